@@ -1,0 +1,36 @@
+# TD3-HER (Fujimoto et al. 2018 + Andrychowicz et al. 2017), hyper-parameters of Table I.
+# Override any field on the command line:  python recipes/td3_her.py env.task=Push collector.epochs=200
+env:
+  task: Reach              # "Reach" | "Push" | "PickAndPlace" | any panda-gym id
+  episode_steps: 50        # fixed episode length (paper: 50); success does not end an episode
+  seed: 0                  # seeds torch, the simulator and the evaluation env (seed + 10000)
+collector:
+  epochs: 10               # paper: Reach 10, Push 200, PickAndPlace 800
+  episodes_per_epoch: 50   # paper: 1 epoch = 50 episodes
+  learning_steps: 50       # L, learning steps after each episode (paper: not given; 50 = one per env step)
+  exploration_sigma: 0.2   # Gaussian action noise, in units of half the action range (HER code's 0.2)
+  random_action_prob: 0.3  # probability of a uniform random action (HER code's random_eps)
+replay:
+  buffer_transitions: 1000000  # Table I: 1e6 transitions (= 20000 episodes of 50 steps)
+  batch_size: 256          # Table I
+  her_strategy: future     # "future" | "final" | "episode"
+  relabel_ratio: 0.8       # share of relabelled goals (k = 4)
+optim:
+  lr_actor: 1.0e-3         # Table I, l_a
+  lr_critic: 1.0e-3        # Table I, l_c
+  gamma: 0.98              # Table I
+  tau: 0.005               # Table I, interpolation factor mu of the target critics (Eq. 18)
+  policy_noise: 0.2        # Table I, c: target policy smoothing (Eq. 15-16)
+  noise_clip: 0.5          # clip of the smoothing noise (TD3's default; paper: not given)
+  policy_delay: 2          # actor (and its target) updated every 2 critic steps (TD3; paper: not given)
+eval:
+  episodes: 10             # clean test episodes after every evaluated epoch
+  every_epochs: 1
+logger:
+  backend: wandb           # "wandb" | "csv" | "none"
+  mode: offline            # "offline" (runs land in <out_dir>/<exp>/wandb, sync later) | "online"
+  project: rgcrl-trl
+  exp_name: null           # default: <method>_<task>_s<seed>
+  out_dir: runs            # checkpoint.pt and summary.json go to <out_dir>/<exp_name>/
+  progress_bar: true
+threads: 2                 # torch.set_num_threads

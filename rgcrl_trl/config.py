@@ -1,0 +1,92 @@
+"""Recipe configuration: a commented YAML file plus ``key.sub=value`` command-line overrides.
+
+The style of TorchRL's sota-implementations (``python td3.py env.name=... optim.lr=...``),
+with OmegaConf instead of Hydra (no working-directory changes, no extra dependency). An
+override of a key that the YAML does not define fails with the list of valid keys, and
+:func:`validate` checks values before any work starts.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import ConfigAttributeError, ConfigKeyError
+
+
+class ConfigError(ValueError):
+    """A config field has a bad value; the message names the field and the allowed values."""
+
+
+def _leaf_keys(cfg: DictConfig, prefix: str = "") -> list[str]:
+    keys = []
+    for k, v in cfg.items():
+        name = f"{prefix}{k}"
+        keys += _leaf_keys(v, name + ".") if isinstance(v, DictConfig) else [name]
+    return keys
+
+
+def load_config(path: str | Path, overrides: Sequence[str] | None = None) -> DictConfig:
+    """Load ``path`` and apply ``overrides`` (``["env.task=Push", ...]``; default: sys.argv)."""
+    base = OmegaConf.load(path)
+    OmegaConf.set_struct(base, True)
+    overrides = list(sys.argv[1:] if overrides is None else overrides)
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not of the form key=value")
+    try:
+        cfg = OmegaConf.merge(base, OmegaConf.from_dotlist(overrides))
+    except (ConfigAttributeError, ConfigKeyError) as err:
+        key = getattr(err, "full_key", None) or str(err).splitlines()[0]
+        raise ConfigError(f"unknown config key {key!r}; valid keys: {_leaf_keys(base)}") from None
+    return cfg
+
+
+def _check(cond: bool, field: str, value, allowed: str) -> None:
+    if not cond:
+        raise ConfigError(f"{field}={value!r} is invalid: {allowed}")
+
+
+def validate(cfg: DictConfig) -> DictConfig:
+    """Check the fields shared by every recipe; raise :class:`ConfigError` on the first bad one."""
+    from rgcrl_trl.envs import resolve_task
+    from rgcrl_trl.her import STRATEGIES
+
+    try:
+        resolve_task(cfg.env.task)
+    except (ValueError, TypeError) as err:
+        raise ConfigError(f"env.task: {err}") from None
+    pos_int = "must be a positive integer"
+    for field in ("env.episode_steps", "collector.epochs", "collector.episodes_per_epoch",
+                  "replay.batch_size", "replay.buffer_transitions", "eval.episodes",
+                  "eval.every_epochs"):
+        v = OmegaConf.select(cfg, field)
+        _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, field, v, pos_int)
+    L = cfg.collector.learning_steps
+    _check(isinstance(L, int) and L >= 0, "collector.learning_steps", L, "must be an int >= 0")
+    _check(0 <= cfg.replay.relabel_ratio <= 1, "replay.relabel_ratio", cfg.replay.relabel_ratio,
+           "must be in [0, 1]")
+    _check(cfg.replay.her_strategy in STRATEGIES, "replay.her_strategy", cfg.replay.her_strategy,
+           f"must be one of {list(STRATEGIES)}")
+    _check(cfg.collector.exploration_sigma >= 0, "collector.exploration_sigma",
+           cfg.collector.exploration_sigma, "must be >= 0")
+    _check(0 <= cfg.collector.random_action_prob <= 1, "collector.random_action_prob",
+           cfg.collector.random_action_prob, "must be in [0, 1]")
+    _check(0 < cfg.optim.gamma <= 1, "optim.gamma", cfg.optim.gamma, "must be in (0, 1]")
+    _check(0 < cfg.optim.tau <= 1, "optim.tau", cfg.optim.tau, "must be in (0, 1]")
+    for field in ("optim.lr_actor", "optim.lr_critic"):
+        v = OmegaConf.select(cfg, field)
+        _check(v > 0, field, v, "must be > 0")
+    _check(cfg.logger.backend in ("wandb", "csv", "none"), "logger.backend", cfg.logger.backend,
+           "must be one of ['wandb', 'csv', 'none']")
+    _check(cfg.logger.mode in ("offline", "online"), "logger.mode", cfg.logger.mode,
+           "must be 'offline' or 'online'")
+    capacity = cfg.replay.buffer_transitions // cfg.env.episode_steps
+    _check(capacity >= 1, "replay.buffer_transitions", cfg.replay.buffer_transitions,
+           f"must hold at least one episode of env.episode_steps={cfg.env.episode_steps}")
+    _check(cfg.replay.batch_size <= cfg.replay.buffer_transitions, "replay.batch_size",
+           cfg.replay.batch_size,
+           f"must not exceed replay.buffer_transitions={cfg.replay.buffer_transitions}")
+    _check(isinstance(cfg.threads, int) and cfg.threads > 0, "threads", cfg.threads, pos_int)
+    return cfg

@@ -1,0 +1,230 @@
+"""panda-gym tasks as TorchRL envs, and the vectorised goal reward used for relabelling.
+
+``make_env("Reach", seed=0)`` returns a :class:`torchrl.envs.GymWrapper` over
+``PandaReach-v3`` whose tensordicts carry ``observation``, ``achieved_goal``,
+``desired_goal``, ``reward``, ``done``/``terminated``/``truncated`` and, after a step,
+``("next", "is_success")``.
+
+Episode length (paper, Sec. IV-B: "1 episode contains 50 time steps"). panda-gym v3 sets
+``terminated = is_success``, which would end an episode early on success and give episodes
+of varying length. By default (``terminate_on_success=False``) we drop that termination:
+every episode lasts exactly ``max_episode_steps`` (50) steps and ends by truncation, the
+agent keeps being rewarded for *staying* at the goal, and the critic bootstraps through the
+success state (reaching a goal is not a terminal event of the robot's dynamics; this is also
+what the original HER implementation does with its fixed-horizon Fetch tasks). Success of an
+episode is ``("next", "is_success")`` at its last step. Pass ``terminate_on_success=True``
+to keep panda-gym's behaviour (the episode-storage replay buffer of :mod:`rgcrl_trl.her`
+then refuses the variable-length episodes with a clear error).
+
+What this module does not do: it does not normalise observations (that lives in the
+policy/critic input path, :class:`rgcrl_trl.models.InputNormalizer`, so an attack on raw
+observations composes with it) and it does not concatenate observation and goal.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import sys
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Categorical, Composite
+from torchrl.envs import GymWrapper
+from torchrl.envs.gym_like import BaseInfoDictReader
+
+
+#: Short task names of the paper mapped to panda-gym v3 ids.
+TASKS = {
+    "Reach": "PandaReach-v3",
+    "Push": "PandaPush-v3",
+    "PickAndPlace": "PandaPickAndPlace-v3",
+}
+
+EPISODE_STEPS = 50  # paper, Sec. IV-B
+
+
+def panda_ids() -> list[str]:
+    """Every panda-gym id registered in gymnasium."""
+    return sorted(k for k in gym.registry if k.startswith("Panda"))
+
+
+def resolve_task(task: str) -> str:
+    """Map ``"Reach"`` / ``"Push"`` / ``"PickAndPlace"`` or a panda-gym id to a gym id.
+
+    Raises:
+        ValueError: naming the bad value and listing the valid ones.
+    """
+    if not isinstance(task, str):
+        raise TypeError(f"task must be a string, got {type(task).__name__}: {task!r}")
+    if task in TASKS:
+        return TASKS[task]
+    ids = panda_ids()
+    if task in ids:
+        return task
+    raise ValueError(
+        f"unknown task {task!r}; valid tasks are {sorted(TASKS)} or any panda-gym id: {ids}"
+    )
+
+
+class GoalReward(torch.nn.Module):
+    """Vectorised torch twin of panda-gym's ``Task.compute_reward`` and ``is_success``.
+
+    ``reward = -(||ag - g||_2 > threshold)`` (sparse) or ``-||ag - g||_2`` (dense), over the
+    last dimension, for any batch shape; the output keeps a trailing singleton dimension to
+    match TorchRL's ``reward`` spec. Valid for the distance-based tasks (Reach, Push, Slide,
+    PickAndPlace, Stack); Flip measures an angle and is refused by :func:`make_env`.
+    """
+
+    def __init__(self, distance_threshold: float = 0.05, reward_type: str = "sparse"):
+        super().__init__()
+        if reward_type not in ("sparse", "dense"):
+            raise ValueError(f"reward_type must be 'sparse' or 'dense', got {reward_type!r}")
+        if not distance_threshold > 0:
+            raise ValueError(f"distance_threshold must be > 0, got {distance_threshold!r}")
+        self.distance_threshold = float(distance_threshold)
+        self.reward_type = reward_type
+
+    def distance(self, achieved_goal: torch.Tensor, desired_goal: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.vector_norm(achieved_goal - desired_goal, dim=-1, keepdim=True)
+
+    def is_success(self, achieved_goal: torch.Tensor, desired_goal: torch.Tensor) -> torch.Tensor:
+        return self.distance(achieved_goal, desired_goal) < self.distance_threshold
+
+    def forward(self, achieved_goal: torch.Tensor, desired_goal: torch.Tensor) -> torch.Tensor:
+        d = self.distance(achieved_goal, desired_goal)
+        if self.reward_type == "sparse":
+            return -(d > self.distance_threshold).to(achieved_goal.dtype)
+        return -d
+
+    def extra_repr(self) -> str:
+        return f"distance_threshold={self.distance_threshold}, reward_type={self.reward_type!r}"
+
+
+class SuccessInfoReader(BaseInfoDictReader):
+    """Reads panda-gym's ``info["is_success"]`` (a Python bool) into ``("next", "is_success")``.
+
+    torchrl's ``default_info_dict_reader`` fails on the plain bool; this converts it.
+    """
+
+    def __init__(self):
+        self._spec = Composite(is_success=Categorical(2, shape=(1,), dtype=torch.bool))
+
+    def __call__(self, info_dict: dict[str, Any], tensordict: TensorDictBase) -> TensorDictBase:
+        value = info_dict.get("is_success", False)
+        tensordict.set("is_success", torch.as_tensor(value, dtype=torch.bool).reshape(1))
+        return tensordict
+
+    @property
+    def info_spec(self) -> Composite:
+        return self._spec
+
+
+class _PandaFixes(gym.Wrapper):
+    """Two fixes to panda-gym v3's ``RobotTaskEnv``.
+
+    * Seeding: its ``reset(seed=None)`` re-seeds the task's goal/object sampler from OS
+      entropy (``seeding.np_random(None)``), so episodes after the first are not reproducible
+      even when the first reset was seeded. Here every unseeded reset gets a seed drawn from
+      a generator that the last seeded reset initialised.
+    * Optionally drops ``terminated = is_success`` so episodes keep their fixed length.
+    """
+
+    def __init__(self, env, terminate_on_success: bool):
+        super().__init__(env)
+        self.terminate_on_success = terminate_on_success
+        self._seeds = np.random.default_rng()
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self._seeds = np.random.default_rng(seed)
+        else:
+            seed = int(self._seeds.integers(2**31 - 1))
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated and self.terminate_on_success, truncated, info
+
+
+@contextlib.contextmanager
+def _quiet_c_stdout():
+    """Silence the ``argv[0]=...`` lines that pybullet's C code prints on every env creation."""
+    sys.stdout.flush()
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # stdout replaced by a non-file object
+        yield
+        return
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), fd)
+            yield
+    finally:
+        try:  # flush C stdio's buffer while it still points at /dev/null
+            ctypes.CDLL(None).fflush(None)
+        except (OSError, AttributeError):
+            pass
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
+with _quiet_c_stdout():
+    import panda_gym  # noqa: F401,E402  (registers the Panda* ids; pybullet prints on import)
+
+
+def make_env(
+    task: str,
+    *,
+    seed: int | None = None,
+    max_episode_steps: int = EPISODE_STEPS,
+    terminate_on_success: bool = False,
+    reward_type: str | None = None,
+    device: str | torch.device = "cpu",
+) -> GymWrapper:
+    """Build a panda-gym task as a TorchRL env (see the module docstring for the episode rule).
+
+    Args:
+        task: ``"Reach"``, ``"Push"``, ``"PickAndPlace"`` or any panda-gym id.
+        seed: seeds the simulator (goal and object sampling) when given.
+        max_episode_steps: fixed episode length (default 50, as in the paper).
+        terminate_on_success: keep panda-gym's early termination on success.
+        reward_type: ``"sparse"`` or ``"dense"``; ``None`` keeps the id's own type.
+
+    :func:`goal_reward_fn` gives the :class:`GoalReward` equal to the task's ``compute_reward``.
+    """
+    gym_id = resolve_task(task)
+    if "Flip" in gym_id:
+        raise ValueError(
+            f"task {task!r}: Flip rewards an angle distance, which GoalReward does not implement"
+        )
+    if not (isinstance(max_episode_steps, int) and max_episode_steps > 0):
+        raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}")
+    kwargs = {} if reward_type is None else {"reward_type": reward_type}
+    with _quiet_c_stdout():
+        genv = gym.make(gym_id, max_episode_steps=max_episode_steps, **kwargs)
+    genv = _PandaFixes(genv, terminate_on_success)
+    env = GymWrapper(genv, device=device)
+    env.set_info_dict_reader(SuccessInfoReader())
+    if seed is not None:
+        env.set_seed(int(seed))
+    return env
+
+
+def panda_task(env) -> Any:
+    """The panda-gym ``Task`` object behind a TorchRL env built by :func:`make_env`."""
+    base = env
+    while hasattr(base, "base_env"):  # TransformedEnv
+        base = base.base_env
+    # Gymnasium 1.x does not forward attributes through wrappers: go through ``unwrapped``.
+    return base._env.unwrapped.task
+
+
+def goal_reward_fn(env) -> GoalReward:
+    """The :class:`GoalReward` of the env's task (threshold and reward type read from it)."""
+    task = panda_task(env)
+    return GoalReward(task.distance_threshold, task.reward_type)

@@ -1,0 +1,198 @@
+"""Hindsight experience replay as a replay-buffer Transform (paper, Sec. III-B, Eq. 10).
+
+The replay buffer stores whole episodes: one storage element is one episode of ``T`` steps
+(a tensordict of batch shape ``[T]``), so a buffer of 1e6 transitions holds 1e6 / T
+episodes and wraps around one whole episode at a time. Sampling ``B`` elements returns
+``[B, T]`` episodes; :class:`HERTransform` then, for each episode,
+
+1. draws a time step ``t ~ U{0, ..., T-1}`` (uniform over transitions, as episodes have
+   the same length);
+2. with probability ``relabel_ratio`` (0.8, i.e. k = 4 relabelled goals per real one)
+   replaces the goal by an achieved goal of the same episode, chosen by ``strategy``:
+
+   * ``"future"``: ``("next", "achieved_goal")`` at ``t' ~ U{t, ..., T-1}``, i.e. the goal
+     reached in one of the states ``s_{t+1} ... s_T`` (Andrychowicz et al. 2017);
+   * ``"final"``: the achieved goal of the last state, ``t' = T-1``;
+   * ``"episode"``: ``t' ~ U{0, ..., T-1}``;
+
+3. writes the goal to ``desired_goal`` and ``("next", "desired_goal")`` and recomputes
+   everything that depends on it: ``("next", "reward") = r(("next", "achieved_goal"), g)``
+   and, if present, ``("next", "is_success")``.
+
+It returns ``[B]`` transitions. The cost is O(B * T) gathered by the storage plus O(B) here,
+independent of how full the buffer is. On ``extend`` (the inverse pass) it checks that
+what is written really is whole episodes of length ``T``.
+
+What it does not do: variable-length episodes (an episode that ends before ``T`` steps is
+refused; ``make_env``'s default fixed 50-step episodes never do), prioritised sampling, or
+relabelling of keys other than the goal, reward and success flag. ``terminated`` is not
+recomputed: with ``make_env``'s default, success is not terminal.
+
+Example:
+    >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    >>> her = HERTransform(reward_fn=goal_reward_fn(env), episode_length=50)
+    >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(20_000), batch_size=256,
+    ...                             transform=her)
+    >>> rb.extend(episode.unsqueeze(0))   # one [50] episode from the collector
+    >>> batch = rb.sample()               # [256] relabelled transitions
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from torchrl.envs.transforms import Transform
+
+STRATEGIES = ("future", "final", "episode")
+
+
+class HERTransform(Transform):
+    """Relabels sampled episodes ``[B, T]`` into hindsight transitions ``[B]`` (see module doc).
+
+    Args:
+        reward_fn: ``reward_fn(achieved_goal, desired_goal) -> reward`` with a trailing
+            singleton dim; :class:`rgcrl_trl.envs.GoalReward` (``goal_reward_fn(env)``).
+            If it has an ``is_success`` method, the success flag is recomputed with it.
+        episode_length: ``T``; written episodes must have this length.
+        relabel_ratio: probability that a transition gets a hindsight goal (0.8, k = 4).
+        strategy: ``"future"`` (default), ``"final"`` or ``"episode"``.
+        achieved_goal_key, desired_goal_key, reward_key, success_key, done_key: tensordict
+            keys (the ``next`` entries are derived: ``("next", key)``).
+        generator: optional ``torch.Generator`` for the draws (else torch's global RNG).
+    """
+
+    def __init__(
+        self,
+        reward_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        episode_length: int,
+        *,
+        relabel_ratio: float = 0.8,
+        strategy: str = "future",
+        achieved_goal_key: NestedKey = "achieved_goal",
+        desired_goal_key: NestedKey = "desired_goal",
+        reward_key: NestedKey = "reward",
+        success_key: NestedKey = "is_success",
+        done_key: NestedKey = "done",
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__(in_keys=[], out_keys=[])
+        if strategy not in STRATEGIES:
+            raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+        if not (0.0 <= float(relabel_ratio) <= 1.0):
+            raise ValueError(f"relabel_ratio must be in [0, 1], got {relabel_ratio!r}")
+        if not (isinstance(episode_length, int) and episode_length > 0):
+            raise ValueError(f"episode_length must be a positive int, got {episode_length!r}")
+        self.__dict__["reward_fn"] = reward_fn  # not a submodule: holds no state to save
+        self.episode_length = episode_length
+        self.relabel_ratio = float(relabel_ratio)
+        self.strategy = strategy
+        self.generator = generator
+        nxt = lambda k: ("next", *((k,) if isinstance(k, str) else k))  # noqa: E731
+        self.desired_goal_key = desired_goal_key
+        self.next_desired_goal_key = nxt(desired_goal_key)
+        self.next_achieved_goal_key = nxt(achieved_goal_key)
+        self.next_reward_key = nxt(reward_key)
+        self.next_success_key = nxt(success_key)
+        self.next_done_key = nxt(done_key)
+
+    # -- sampling side ---------------------------------------------------------------
+    def _draw_steps(self, batch: int, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Return ``(t, t_goal, relabel)``: transition step, goal step, relabel mask; all [B]."""
+        T, g = self.episode_length, self.generator
+        u = torch.rand(3, batch, generator=g, device=device)
+        t = (u[0] * T).long().clamp_max(T - 1)
+        if self.strategy == "future":
+            t_goal = t + ((u[1] * (T - t)).long()).clamp_max(T - 1 - t)
+        elif self.strategy == "final":
+            t_goal = torch.full_like(t, T - 1)
+        else:  # episode
+            t_goal = (u[1] * T).long().clamp_max(T - 1)
+        relabel = u[2] < self.relabel_ratio
+        return t, t_goal, relabel
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.ndim < 2 or tensordict.shape[-1] != self.episode_length:
+            raise ValueError(
+                f"HERTransform expects sampled episodes of shape [B, {self.episode_length}], "
+                f"got batch shape {tuple(tensordict.shape)}; store whole episodes "
+                f"(one buffer element = one episode)"
+            )
+        episodes = tensordict.reshape(-1, self.episode_length)
+        B = episodes.shape[0]
+        t, t_goal, relabel = self._draw_steps(B, episodes.device)
+        rows = torch.arange(B, device=episodes.device)
+        out = episodes[rows, t]  # [B] transitions (gathers every key)
+        future_ag = episodes.get(self.next_achieved_goal_key)[rows, t_goal]
+        goal = torch.where(relabel.unsqueeze(-1), future_ag, out.get(self.desired_goal_key))
+        out.set(self.desired_goal_key, goal)
+        out.set(self.next_desired_goal_key, goal)
+        achieved = out.get(self.next_achieved_goal_key)
+        reward = out.get(self.next_reward_key)
+        out.set(self.next_reward_key, self.reward_fn(achieved, goal).to(reward.dtype))
+        is_success = getattr(self.reward_fn, "is_success", None)
+        if is_success is not None and self.next_success_key in out.keys(True):
+            out.set(self.next_success_key, is_success(achieved, goal))
+        return out.reshape(*tensordict.shape[:-1])
+
+    # -- writing side (ReplayBuffer.extend calls inv) ----------------------------------
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.ndim < 2 or tensordict.shape[-1] != self.episode_length:
+            raise ValueError(
+                f"HERTransform: the replay buffer stores whole episodes of "
+                f"{self.episode_length} steps; got a batch of shape {tuple(tensordict.shape)}. "
+                f"Write episodes as [n_episodes, {self.episode_length}] "
+                f"(e.g. collector batch.unsqueeze(0))."
+            )
+        done = tensordict.get(self.next_done_key, None)
+        if done is not None and done[..., :-1, :].any():
+            raise ValueError(
+                "HERTransform: an episode ends before its last step; variable-length episodes "
+                "are not supported (build the env with terminate_on_success=False and make "
+                "the collector's frames_per_batch a multiple of the episode length)"
+            )
+        return tensordict
+
+    def inv(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._inv_call(tensordict)
+
+    def extra_repr(self) -> str:
+        return (f"strategy={self.strategy!r}, relabel_ratio={self.relabel_ratio}, "
+                f"episode_length={self.episode_length}")
+
+
+def make_her_replay_buffer(
+    reward_fn,
+    *,
+    episode_length: int,
+    buffer_transitions: int = 1_000_000,
+    batch_size: int = 256,
+    relabel_ratio: float = 0.8,
+    strategy: str = "future",
+    generator: torch.Generator | None = None,
+    prefetch: int | None = None,
+):
+    """A ``TensorDictReplayBuffer`` of whole episodes with :class:`HERTransform` attached.
+
+    ``buffer_transitions`` counts transitions (Table I: 1e6); the storage holds
+    ``buffer_transitions // episode_length`` episodes.
+    """
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.data.replay_buffers import RandomSampler
+
+    n_episodes = buffer_transitions // episode_length
+    if n_episodes < 1:
+        raise ValueError(
+            f"buffer_transitions={buffer_transitions} holds no whole episode of "
+            f"{episode_length} steps"
+        )
+    if not (isinstance(batch_size, int) and batch_size > 0):
+        raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(n_episodes),
+        sampler=RandomSampler(),
+        batch_size=batch_size,
+        transform=HERTransform(reward_fn, episode_length, relabel_ratio=relabel_ratio,
+                               strategy=strategy, generator=generator),
+        prefetch=prefetch,
+    )

@@ -1,0 +1,278 @@
+"""Trainer hooks and factories shared by every recipe (paper, Algorithm 2's outer loops).
+
+A recipe builds a :class:`torchrl.trainers.Trainer` whose collector yields one whole episode
+per batch (``frames_per_batch = T``) and whose ``optim_steps_per_batch`` is ``L``, the
+learning steps after each episode; the project's own steps are hooks that a user can
+register in a Trainer of their own:
+
+=========================  ======================  ==========================================
+hook                       trainer stage           what it does
+=========================  ======================  ==========================================
+:class:`NormalizerHook`    ``batch_process``       folds the new episode into the input stats
+:class:`EpisodeReplay`     ``batch_process`` /     stores the episode as one buffer element;
+                           ``process_optim_batch`` samples a HER-relabelled batch per step
+:class:`TrainLog`          ``post_optim_complete`` logs the mean losses under ``train/``
+:class:`EpochEvaluation`   ``post_steps_log``      every epoch: clean success rate (``eval/``)
+:class:`FinalArtifacts`    ``shutdown``            checkpoint (state dicts) + JSON summary
+=========================  ======================  ==========================================
+
+Target networks are updated after every learning step (Algorithm 2, line 18):
+``TargetNetUpdaterHook`` registered on ``post_optim``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase
+
+from rgcrl_trl.evaluate import evaluate_policy
+
+CHECKPOINT_FORMAT = 1
+
+
+class NormalizerHook(TrainerHookBase):
+    """Updates an :class:`~rgcrl_trl.models.InputNormalizer` with each collected episode.
+
+    The goal statistics see both the desired goals and the achieved goals of the episode,
+    because HER feeds achieved goals to the networks as goals.
+    """
+
+    def __init__(self, normalizer, achieved_goal_key=("next", "achieved_goal")):
+        self.normalizer = normalizer
+        self.achieved_goal_key = achieved_goal_key
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        if self.normalizer is not None:
+            self.normalizer.obs.update(batch.get(self.normalizer.obs_key))
+            goals = torch.cat([batch.get(self.normalizer.goal_key).reshape(-1, self.normalizer.goal.mean.numel()),
+                               batch.get(self.achieved_goal_key).reshape(-1, self.normalizer.goal.mean.numel())])
+            self.normalizer.goal.update(goals)
+        return batch
+
+    def state_dict(self) -> dict[str, Any]:
+        return {} if self.normalizer is None else self.normalizer.state_dict()
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if self.normalizer is not None and state_dict:
+            self.normalizer.load_state_dict(state_dict)
+
+    def register(self, trainer: Trainer, name: str = "normalizer"):
+        trainer.register_op("batch_process", self)
+        trainer.register_module(name, self)
+
+
+class EpisodeReplay(ReplayBufferTrainer):
+    """``ReplayBufferTrainer`` that stores each collector batch as *one* episode element.
+
+    The collector yields ``[T]`` (one episode); it is written as ``[1, T]`` so the buffer's
+    :class:`~rgcrl_trl.her.HERTransform` can relabel within episodes. Sampling returns the
+    relabelled ``[batch_size]`` transitions.
+    """
+
+    def extend(self, batch: TensorDictBase) -> TensorDictBase:
+        episodes = batch.unsqueeze(0) if batch.ndim == 1 else batch
+        self.replay_buffer.extend(episodes.exclude("collector").cpu())
+        return batch
+
+    def register(self, trainer: Trainer, name: str = "replay_buffer"):
+        trainer.register_op("batch_process", self.extend)
+        trainer.register_op("process_optim_batch", self.sample)
+        trainer.register_module(name, self)
+
+
+class TrainLog(TrainerHookBase):
+    """Logs the learning steps' mean losses under ``train/`` (stable, prefixed names)."""
+
+    def __call__(self, optim_steps: int, average_losses: TensorDictBase | None) -> dict:
+        out = {"train/optim_steps": optim_steps}
+        if average_losses is not None:
+            for key, value in average_losses.items():
+                if isinstance(value, torch.Tensor) and value.numel() == 1:
+                    out[f"train/{key}"] = float(value)
+        return out
+
+    def register(self, trainer: Trainer, name: str = "train_log"):
+        trainer.register_op("post_optim_complete_log", self)
+
+
+class EpochEvaluation(TrainerHookBase):
+    """Every ``every_epochs`` epochs: success rate of the deterministic policy on ``env``.
+
+    Logs ``eval/success_rate``, ``eval/return``, ``epoch``, ``time/env_steps_per_s`` and
+    ``time/elapsed_s``, prints one line per evaluation, and keeps the curve in ``history``.
+    Extra evaluations (e.g. under attack) are added with ``extra={"eval_attacked": fn}``,
+    where ``fn(policy) -> dict`` of metrics.
+    """
+
+    def __init__(self, env, policy, *, episodes: int, episode_steps: int,
+                 episodes_per_epoch: int, every_epochs: int = 1,
+                 extra: dict[str, Callable[[Any], dict]] | None = None, verbose: bool = True):
+        self.env, self.policy = env, policy
+        self.episodes, self.episode_steps = episodes, episode_steps
+        self.episodes_per_epoch, self.every_epochs = episodes_per_epoch, every_epochs
+        self.extra = extra or {}
+        self.verbose = verbose
+        self.episodes_seen = 0
+        self.history: list[dict] = []
+        self._t0 = time.perf_counter()
+        self._elapsed_before = 0.0  # wall time of earlier (resumed) segments
+        self.eval_time = 0.0  # wall time spent in evaluations (excluded from train rates)
+
+    def elapsed(self) -> float:
+        return self._elapsed_before + time.perf_counter() - self._t0
+
+    def train_steps_per_s(self) -> float:
+        """Environment steps per second of the training loop (collection + learning)."""
+        train_time = self.elapsed() - self.eval_time
+        return self.episodes_seen * self.episode_steps / max(train_time, 1e-9)
+
+    def __call__(self, batch: TensorDictBase | None) -> dict | None:
+        self.episodes_seen += 1
+        if self.episodes_seen % (self.episodes_per_epoch * self.every_epochs):
+            return None
+        epoch = self.episodes_seen // self.episodes_per_epoch
+        env_steps = self.episodes_seen * self.episode_steps
+        t_eval = time.perf_counter()
+        row = {"epoch": epoch, "env_steps": env_steps}
+        row.update({f"eval/{k}": v for k, v in evaluate_policy(
+            self.env, self.policy, self.episodes, self.episode_steps).items() if k != "episodes"})
+        for prefix, fn in self.extra.items():
+            row.update({f"{prefix}/{k}": v for k, v in fn(self.policy).items()})
+        self.eval_time += time.perf_counter() - t_eval
+        row["time/elapsed_s"] = self.elapsed()
+        row["time/train_env_steps_per_s"] = self.train_steps_per_s()
+        self.history.append(row)
+        if self.verbose:
+            shown = ", ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
+                              for k, v in row.items())
+            print(f"[eval] {shown}", flush=True)
+        return row
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"episodes_seen": self.episodes_seen, "history": self.history,
+                "elapsed": self.elapsed(), "eval_time": self.eval_time}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.episodes_seen = int(state_dict["episodes_seen"])
+        self.history = list(state_dict["history"])
+        self._elapsed_before = float(state_dict.get("elapsed", 0.0))
+        self.eval_time = float(state_dict.get("eval_time", 0.0))
+        self._t0 = time.perf_counter()
+
+    def register(self, trainer: Trainer, name: str = "evaluation"):
+        trainer.register_op("post_steps_log", self)
+        trainer.register_module(name, self)
+
+
+def atomic_torch_save(obj: Any, path: str | Path) -> None:
+    """``torch.save`` to ``path.tmp``, fsync, then rename: a reader never sees a partial file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        torch.save(obj, fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_json(obj: Any, path: str | Path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=float))
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Load a checkpoint with ``weights_only=True`` (never executes code from the file)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {str(path)!r}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # pickle.UnpicklingError and friends
+        raise ValueError(
+            f"refusing to load {str(path)!r}: it is not a plain-weights checkpoint ({err})"
+        ) from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{str(path)!r} is not an rgcrl-trl checkpoint (format {CHECKPOINT_FORMAT})")
+    return ckpt
+
+
+class FinalArtifacts(TrainerHookBase):
+    """At shutdown: ``checkpoint.pt`` (state dicts, loadable with ``weights_only=True``) and
+    ``summary.json`` (config, final and per-epoch metrics, timings) in ``run_dir``.
+
+    ``modules`` maps names to objects with ``state_dict()`` (networks, loss, optimisers).
+    ``final_eval`` is called once after training for the final metrics.
+    """
+
+    def __init__(self, run_dir: str | Path, config: dict, modules: dict[str, Any],
+                 evaluation: EpochEvaluation, final_eval: Callable[[], dict] | None = None,
+                 counters: Callable[[], dict] | None = None, logger=None):
+        self.run_dir = Path(run_dir)
+        self.logger = logger
+        self.config, self.modules, self.evaluation = config, modules, evaluation
+        self.final_eval, self.counters = final_eval, counters
+        self.summary: dict | None = None
+
+    def __call__(self) -> None:
+        final = self.final_eval() if self.final_eval is not None else {}
+        counters = self.counters() if self.counters is not None else {}
+        ckpt = {"format": CHECKPOINT_FORMAT, "config": self.config, "counters": counters,
+                **{name: m.state_dict() for name, m in self.modules.items()}}
+        atomic_torch_save(ckpt, self.run_dir / "checkpoint.pt")
+        elapsed = self.evaluation.elapsed()
+        steps = self.evaluation.episodes_seen * self.evaluation.episode_steps
+        self.summary = {
+            "config": self.config,
+            "final": final,
+            "counters": counters,
+            "env_steps": steps,
+            "wall_time_s": elapsed,
+            "eval_time_s": self.evaluation.eval_time,
+            "train_env_steps_per_s": self.evaluation.train_steps_per_s(),
+            "curve": self.evaluation.history,
+            "checkpoint": str(self.run_dir / "checkpoint.pt"),
+        }
+        atomic_write_json(self.summary, self.run_dir / "summary.json")
+        if self.logger is not None:
+            for key, value in final.items():
+                if isinstance(value, (int, float)):
+                    self.logger.log_scalar(f"final/{key}", value, step=steps)
+            experiment = getattr(self.logger, "experiment", None)
+            if hasattr(experiment, "finish"):  # wandb: flush and close the (offline) run
+                experiment.finish()
+        print(f"[done] final={final} wall_time_s={elapsed:.1f} "
+              f"train_env_steps_per_s={self.summary['train_env_steps_per_s']:.1f} -> {self.run_dir}",
+              flush=True)
+
+    def register(self, trainer: Trainer, name: str = "final_artifacts"):
+        trainer.register_op("shutdown", self)
+
+
+def make_logger(cfg, run_dir: Path, exp_name: str):
+    """torchrl logger from ``cfg.logger``: wandb (offline by default), csv, or none."""
+    backend = cfg.logger.backend
+    if backend == "none":
+        return None
+    if backend == "csv":
+        from torchrl.record.loggers import CSVLogger
+        return CSVLogger(exp_name=exp_name, log_dir=str(run_dir))
+    from torchrl.record.loggers import WandbLogger
+    os.environ.setdefault("WANDB_SILENT", "true")
+    return WandbLogger(exp_name=exp_name, offline=cfg.logger.mode == "offline",
+                       save_dir=str(run_dir), project=cfg.logger.project,
+                       config=dict(cfg_to_dict(cfg)), log_env_packages=False)
+
+
+def cfg_to_dict(cfg) -> dict:
+    from omegaconf import OmegaConf
+    return OmegaConf.to_container(cfg, resolve=True)

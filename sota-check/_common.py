@@ -1,0 +1,51 @@
+"""Shared driver of the sota-check scripts: run a recipe on seeds, append to report.md."""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+REPORT = Path(__file__).resolve().parent / "report.md"
+
+
+def run_check(recipe: str, task: str, threshold: float) -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--seeds", default="0,1,2", help="comma-separated, e.g. 0,1,2")
+    args, overrides = parser.parse_known_args()
+    finals, lines = [], []
+    for seed in [int(s) for s in args.seeds.split(",")]:
+        exp = f"sota_{recipe}_{task}_s{seed}"
+        cmd = [sys.executable, str(ROOT / "recipes" / f"{recipe}.py"), f"env.task={task}",
+               f"env.seed={seed}", f"logger.exp_name={exp}", "logger.progress_bar=false",
+               *overrides]
+        t0 = time.time()
+        proc = subprocess.run(cmd, cwd=ROOT)
+        if proc.returncode != 0:
+            lines.append(f"| {recipe} | {task} | {seed} | error (exit {proc.returncode}) | | |")
+            finals.append(float("nan"))
+            continue
+        summary = json.loads((ROOT / "runs" / exp / "summary.json").read_text())
+        success = summary["final"]["success_rate"]
+        finals.append(success)
+        lines.append(f"| {recipe} | {task} | {seed} | {success:.3f} | "
+                     f"{summary['train_env_steps_per_s']:.1f} | {time.time() - t0:.0f} |")
+    ok = all(f >= threshold for f in finals)
+    mean = statistics.fmean(finals)
+    spread = statistics.pstdev(finals) if len(finals) > 1 else 0.0
+    date = datetime.date.today().isoformat()
+    with REPORT.open("a") as fh:
+        if REPORT.stat().st_size == 0:
+            fh.write("| recipe | task | seed | final success | train env steps/s | wall s |\n"
+                     "| --- | --- | --- | --- | --- | --- |\n")
+        fh.write("\n".join(lines) + "\n")
+        fh.write(f"| {recipe} | {task} | **{'PASS' if ok else 'FAIL'}** ({date}, "
+                 f"overrides {overrides or 'none'}) | mean {mean:.3f} +- {spread:.3f} "
+                 f"(threshold {threshold}) | | |\n")
+    print(f"{recipe} {task}: finals={finals} -> {'PASS' if ok else 'FAIL'}")
+    sys.exit(0 if ok else 1)

@@ -1,0 +1,139 @@
+"""HER relabelling on synthetic episodes whose values encode (episode, step)."""
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rgcrl_trl.envs import GoalReward
+from rgcrl_trl.her import HERTransform, make_her_replay_buffer
+
+T = 10
+THRESH = 0.05
+REWARD = GoalReward(THRESH)
+ORIGINAL = -7.0  # marker of the original desired goal
+
+
+def episode(e: int, T: int = T) -> TensorDict:
+    """Observation = (e, t); next achieved goal = (e, t + 1, 0); desired goal = (-7, -7, e)."""
+    t = torch.arange(T, dtype=torch.float32)
+    e_col = torch.full((T,), float(e))
+    ag_next = torch.stack([e_col, t + 1, torch.zeros(T)], -1)
+    ag = torch.stack([e_col, t, torch.zeros(T)], -1)
+    goal = torch.tensor([ORIGINAL, ORIGINAL, float(e)]).expand(T, 3).clone()
+    done = torch.zeros(T, 1, dtype=torch.bool)
+    done[-1] = True
+    return TensorDict({
+        "observation": torch.stack([e_col, t], -1), "achieved_goal": ag, "desired_goal": goal,
+        "action": torch.zeros(T, 2),
+        "next": {"observation": torch.stack([e_col, t + 1], -1), "achieved_goal": ag_next,
+                 "desired_goal": goal.clone(), "reward": REWARD(ag_next, goal),
+                 "done": done, "terminated": torch.zeros(T, 1, dtype=torch.bool),
+                 "truncated": done.clone(), "is_success": torch.zeros(T, 1, dtype=torch.bool)},
+    }, [T])
+
+
+def filled(n_episodes, capacity, strategy="future", ratio=0.8, batch=512):
+    rb = make_her_replay_buffer(REWARD, episode_length=T, buffer_transitions=capacity * T,
+                                batch_size=batch, relabel_ratio=ratio, strategy=strategy)
+    for e in range(n_episodes):
+        rb.extend(episode(e).unsqueeze(0))
+    return rb
+
+
+def check_batch(s, strategy, live_episodes):
+    e, t = s["observation"][:, 0], s["observation"][:, 1]
+    assert set(e.long().tolist()) <= set(live_episodes)
+    g = s["desired_goal"]
+    relabelled = g[:, 0] != ORIGINAL
+    # original goals are the episode's own; relabelled ones are achieved goals of the SAME episode
+    assert torch.equal(g[~relabelled, 2], e[~relabelled])
+    assert torch.equal(g[relabelled, 0], e[relabelled])
+    goal_step = g[relabelled, 1]  # achieved goal (e, k) is the state s_k, k in 1..T
+    if strategy == "future":  # a state after the transition: k in t+1 .. T
+        assert (goal_step >= t[relabelled] + 1).all() and (goal_step <= T).all()
+    elif strategy == "final":
+        assert (goal_step == T).all()
+    else:
+        assert ((goal_step >= 1) & (goal_step <= T)).all()
+    # next goal equals goal; reward and success recomputed from next achieved goal
+    assert torch.equal(s["next", "desired_goal"], g)
+    torch.testing.assert_close(s["next", "reward"], REWARD(s["next", "achieved_goal"], g))
+    assert torch.equal(s["next", "is_success"], REWARD.is_success(s["next", "achieved_goal"], g))
+    # the transition is unchanged: next obs is the step after obs
+    assert torch.equal(s["next", "observation"][:, 1], t + 1)
+    return relabelled
+
+
+@pytest.mark.parametrize("strategy", ["future", "final", "episode"])
+def test_relabelled_goals_are_achieved_goals_of_the_same_episode(strategy):
+    rb = filled(6, capacity=8, strategy=strategy)
+    for _ in range(5):
+        relabelled = check_batch(rb.sample(), strategy, range(6))
+    assert relabelled.any() and (~relabelled).any()
+
+
+def test_future_covers_all_later_steps_and_rewards_hit():
+    rb = filled(3, capacity=8, batch=4096)
+    s = rb.sample()
+    relabelled = check_batch(s, "future", range(3))
+    t = s["observation"][:, 1][relabelled]
+    k = s["desired_goal"][:, 1][relabelled]
+    # from t = 0, every future state s_1..s_T is drawn
+    assert set(k[t == 0].long().tolist()) == set(range(1, T + 1))
+    # the goal of the very next state gives reward 0 (success), any other gives -1
+    r = s["next", "reward"][relabelled].squeeze(-1)
+    assert torch.equal(r == 0, k == t + 1)
+
+
+def test_relabel_ratio():
+    torch.manual_seed(1)
+    s = filled(4, capacity=8, ratio=0.8, batch=20000).sample()
+    share = (s["desired_goal"][:, 0] != ORIGINAL).float().mean().item()
+    assert abs(share - 0.8) < 0.015
+    s0 = filled(4, capacity=8, ratio=0.0, batch=2000).sample()
+    assert (s0["desired_goal"][:, 0] == ORIGINAL).all()
+    s1 = filled(4, capacity=8, ratio=1.0, batch=2000).sample()
+    assert (s1["desired_goal"][:, 0] != ORIGINAL).all()
+
+
+def test_time_steps_uniform():
+    torch.manual_seed(2)
+    s = filled(2, capacity=4, batch=20000).sample()
+    counts = torch.bincount(s["observation"][:, 1].long(), minlength=T).float()
+    assert (counts / counts.sum() - 1 / T).abs().max() < 0.01
+
+
+def test_wraparound_keeps_episodes_whole():
+    rb = filled(23, capacity=5)  # 23 episodes into room for 5: only 18..22 remain
+    assert len(rb) == 5
+    for _ in range(5):
+        check_batch(rb.sample(), "future", range(18, 23))
+
+
+def test_extend_refuses_non_episodes():
+    rb = filled(1, capacity=4)
+    with pytest.raises(ValueError, match="whole episodes"):
+        rb.extend(episode(1)[:5].unsqueeze(0))
+    with pytest.raises(ValueError, match="whole episodes"):
+        rb.extend(episode(1))  # a flat [T] batch, not [1, T]
+    bad = episode(2)
+    bad["next", "done"][3] = True
+    with pytest.raises(ValueError, match="ends before its last step"):
+        rb.extend(bad.unsqueeze(0))
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="strategy"):
+        HERTransform(REWARD, T, strategy="past")
+    with pytest.raises(ValueError, match="relabel_ratio"):
+        HERTransform(REWARD, T, relabel_ratio=1.5)
+    with pytest.raises(ValueError, match="holds no whole episode"):
+        make_her_replay_buffer(REWARD, episode_length=50, buffer_transitions=10)
+
+
+def test_seeded_sampling_repeats():
+    def draw():
+        torch.manual_seed(3)
+        return filled(4, capacity=8).sample()
+    a, b = draw(), draw()
+    assert torch.equal(a["desired_goal"], b["desired_goal"])
+    assert torch.equal(a["observation"], b["observation"])

@@ -1,0 +1,68 @@
+"""Every recipe runs end to end on a tiny budget; its artifacts load safely."""
+import importlib.util
+import json
+import pickle
+from pathlib import Path
+
+import pytest
+import torch
+
+from rgcrl_trl.evaluate import load_policy
+from rgcrl_trl.training import load_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["collector.epochs=2", "collector.episodes_per_epoch=2", "collector.learning_steps=3",
+        "eval.episodes=1", "replay.batch_size=32", "logger.progress_bar=false", "threads=1"]
+
+
+def load_recipe(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "recipes" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("recipe", ["td3_her"])
+def test_recipe_runs_and_writes_artifacts(recipe, tmp_path):
+    load_recipe(recipe).main([*TINY, f"logger.out_dir={tmp_path}", "logger.backend=wandb",
+                              "logger.exp_name=run"])
+    run = tmp_path / "run"
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["env_steps"] == 2 * 2 * 50
+    assert [row["epoch"] for row in summary["curve"]] == [1, 2]
+    assert 0.0 <= summary["final"]["success_rate"] <= 1.0
+    assert summary["counters"]["optim_steps"] == 4 * 3
+    assert list((run / "wandb").glob("offline-run-*/run-*.wandb")), "no offline wandb run"
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert ckpt["normalizer"]["obs.count"] == 200
+    actor, normalizer, cfg = load_policy(run / "checkpoint.pt")
+    assert cfg["env"]["task"] == "Reach"
+    assert torch.equal(actor.state_dict()["module.mlp.0.weight"],
+                       ckpt["loss"]["actor_network_params.module.mlp.0.weight"])
+
+
+def test_same_seed_same_training(tmp_path):
+    recipe = load_recipe("td3_her")
+    weights = []
+    for name in ("a", "b"):
+        recipe.main([*TINY, f"logger.out_dir={tmp_path}", "logger.backend=none",
+                     f"logger.exp_name={name}"])
+        weights.append(load_checkpoint(tmp_path / name / "checkpoint.pt")["loss"])
+    assert weights[0].keys() == weights[1].keys()
+    for key in weights[0]:
+        assert torch.equal(weights[0][key], weights[1][key]), key
+
+
+class _Evil:
+    def __reduce__(self):
+        return (print, ("owned",))
+
+
+def test_malicious_checkpoint_is_refused(tmp_path):
+    path = tmp_path / "evil.pt"
+    with open(path, "wb") as fh:
+        pickle.dump({"format": 1, "actor": _Evil()}, fh)
+    with pytest.raises(ValueError, match="refusing to load"):
+        load_checkpoint(path)
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_checkpoint(tmp_path / "missing.pt")
