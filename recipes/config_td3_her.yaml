@@ -25,6 +25,7 @@ optim:
   policy_delay: 2          # actor (and its target) updated every 2 critic steps (TD3; paper: not given)
 eval:
   episodes: 10             # clean test episodes after every evaluated epoch
+  final_episodes: 100      # test episodes of the final evaluation (paper: 100 per model)
   every_epochs: 1
 logger:
   backend: wandb           # "wandb" | "csv" | "none"

@@ -27,9 +27,18 @@ def _leaf_keys(cfg: DictConfig, prefix: str = "") -> list[str]:
     return keys
 
 
+def _load_yaml(path: Path) -> DictConfig:
+    """Load a YAML config; a top-level ``_base_: other.yaml`` is loaded first and extended."""
+    cfg = OmegaConf.load(path)
+    parent = cfg.pop("_base_", None)
+    if parent is None:
+        return cfg
+    return OmegaConf.merge(_load_yaml(path.parent / parent), cfg)
+
+
 def load_config(path: str | Path, overrides: Sequence[str] | None = None) -> DictConfig:
     """Load ``path`` and apply ``overrides`` (``["env.task=Push", ...]``; default: sys.argv)."""
-    base = OmegaConf.load(path)
+    base = _load_yaml(Path(path))
     OmegaConf.set_struct(base, True)
     overrides = list(sys.argv[1:] if overrides is None else overrides)
     for item in overrides:
@@ -59,7 +68,7 @@ def validate(cfg: DictConfig) -> DictConfig:
         raise ConfigError(f"env.task: {err}") from None
     pos_int = "must be a positive integer"
     for field in ("env.episode_steps", "collector.epochs", "collector.episodes_per_epoch",
-                  "replay.batch_size", "replay.buffer_transitions", "eval.episodes",
+                  "replay.batch_size", "replay.buffer_transitions", "eval.episodes", "eval.final_episodes",
                   "eval.every_epochs"):
         v = OmegaConf.select(cfg, field)
         _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, field, v, pos_int)
@@ -90,3 +99,31 @@ def validate(cfg: DictConfig) -> DictConfig:
            f"must not exceed replay.buffer_transitions={cfg.replay.buffer_transitions}")
     _check(isinstance(cfg.threads, int) and cfg.threads > 0, "threads", cfg.threads, pos_int)
     return cfg
+
+
+def validate_rgcrl(cfg: DictConfig) -> DictConfig:
+    """:func:`validate` plus the RGCAC and attack sections."""
+    validate(cfg)
+    _check(cfg.rgcac.beta >= 0, "rgcac.beta", cfg.rgcac.beta, "must be >= 0")
+    _check(cfg.rgcac.lr_lambda > 0, "rgcac.lr_lambda", cfg.rgcac.lr_lambda, "must be > 0")
+    _check(0 < cfg.rgcac.lambda_min <= cfg.rgcac.lambda_init <= cfg.rgcac.lambda_max,
+           "rgcac.lambda_init", cfg.rgcac.lambda_init,
+           "need 0 < rgcac.lambda_min <= rgcac.lambda_init <= rgcac.lambda_max")
+    validate_attack(cfg.attack, "attack")
+    return cfg
+
+
+def validate_attack(section: DictConfig, name: str = "attack") -> DictConfig:
+    """Budgets >= 0, omega in [0, 1], positive step counts."""
+    for field in ("delta_m", "delta_a"):
+        v = section[field]
+        _check(isinstance(v, (int, float)) and v >= 0, f"{name}.{field}", v,
+               "must be a number >= 0 (an L1 budget)")
+    _check(0 <= section.omega <= 1, f"{name}.omega", section.omega, "must be in [0, 1]")
+    for field in ("whitebox_steps", "blackbox_iterations"):
+        v = section[field]
+        _check(isinstance(v, int) and v >= 1, f"{name}.{field}", v, "must be an int >= 1")
+    for field in ("eta", "xi", "ucb_beta"):
+        v = section[field]
+        _check(v > 0, f"{name}.{field}", v, "must be > 0")
+    return section

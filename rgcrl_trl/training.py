@@ -107,17 +107,19 @@ class EpochEvaluation(TrainerHookBase):
     Logs ``eval/success_rate``, ``eval/return``, ``epoch``, ``time/env_steps_per_s`` and
     ``time/elapsed_s``, prints one line per evaluation, and keeps the curve in ``history``.
     Extra evaluations (e.g. under attack) are added with ``extra={"eval_attacked": fn}``,
-    where ``fn(policy) -> dict`` of metrics.
+    where ``fn(policy, episodes) -> dict`` of metrics.
     """
 
     def __init__(self, env, policy, *, episodes: int, episode_steps: int,
                  episodes_per_epoch: int, every_epochs: int = 1,
-                 extra: dict[str, Callable[[Any], dict]] | None = None, verbose: bool = True):
+                 extra: dict[str, Callable[[Any, int], dict]] | None = None, verbose: bool = True,
+                 progress_path: str | Path | None = None):
         self.env, self.policy = env, policy
         self.episodes, self.episode_steps = episodes, episode_steps
         self.episodes_per_epoch, self.every_epochs = episodes_per_epoch, every_epochs
         self.extra = extra or {}
         self.verbose = verbose
+        self.progress_path = progress_path  # curve rewritten (atomically) after each evaluation
         self.episodes_seen = 0
         self.history: list[dict] = []
         self._t0 = time.perf_counter()
@@ -143,11 +145,13 @@ class EpochEvaluation(TrainerHookBase):
         row.update({f"eval/{k}": v for k, v in evaluate_policy(
             self.env, self.policy, self.episodes, self.episode_steps).items() if k != "episodes"})
         for prefix, fn in self.extra.items():
-            row.update({f"{prefix}/{k}": v for k, v in fn(self.policy).items()})
+            row.update({f"{prefix}/{k}": v for k, v in fn(self.policy, self.episodes).items()})
         self.eval_time += time.perf_counter() - t_eval
         row["time/elapsed_s"] = self.elapsed()
         row["time/train_env_steps_per_s"] = self.train_steps_per_s()
         self.history.append(row)
+        if self.progress_path is not None:
+            atomic_write_json({"curve": self.history}, self.progress_path)
         if self.verbose:
             shown = ", ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
                               for k, v in row.items())
@@ -276,3 +280,36 @@ def make_logger(cfg, run_dir: Path, exp_name: str):
 def cfg_to_dict(cfg) -> dict:
     from omegaconf import OmegaConf
     return OmegaConf.to_container(cfg, resolve=True)
+
+
+class LossSideAttack(TrainerHookBase):
+    """``process_optim_batch``: runs a loss-side attack on the sampled (HER-relabelled) batch.
+
+    Only the learning steps that update the actor read the perturbed observation (the critic
+    never does), so with ``every = policy_delay`` the attack runs on exactly those steps, in
+    step with :class:`~rgcrl_trl.objectives.rgcac.RGCACOptimizationStepper` (both count
+    calls from 0; the attack runs when ``count % every == 0``), and other batches pass
+    through unchanged.
+    """
+
+    def __init__(self, attack, every: int = 1):
+        if not (isinstance(every, int) and every >= 1):
+            raise ValueError(f"every must be an int >= 1, got {every!r}")
+        self.attack, self.every = attack, every
+        self.count = 0
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        self.count += 1
+        if self.count % self.every:
+            return batch
+        return self.attack(batch)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"count": self.count}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.count = int(state_dict["count"])
+
+    def register(self, trainer: Trainer, name: str = "loss_side_attack"):
+        trainer.register_op("process_optim_batch", self)
+        trainer.register_module(name, self)

@@ -12,6 +12,7 @@ from rgcrl_trl.training import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["collector.epochs=2", "collector.episodes_per_epoch=2", "collector.learning_steps=3",
+        "eval.final_episodes=2",
         "eval.episodes=1", "replay.batch_size=32", "logger.progress_bar=false", "threads=1"]
 
 
@@ -22,7 +23,7 @@ def load_recipe(name):
     return module
 
 
-@pytest.mark.parametrize("recipe", ["td3_her"])
+@pytest.mark.parametrize("recipe", ["td3_her", "rgcrl"])
 def test_recipe_runs_and_writes_artifacts(recipe, tmp_path):
     load_recipe(recipe).main([*TINY, f"logger.out_dir={tmp_path}", "logger.backend=wandb",
                               "logger.exp_name=run"])

@@ -1,0 +1,76 @@
+"""HER sample time per batch of 256 at buffer fills of 1e4, 1e5, 1e6 transitions.
+
+    python benchmarks/bench_her.py [--repeats 200] [--threads 1]
+
+PickAndPlace dimensions (observation 19, goals 3, action 4), 50-step episodes. The buffer is
+filled with random episodes (contents do not affect the cost); each fill is timed on the same
+run so the ratios are comparable. Prints a markdown table: mean / median ms per sample() call
+(storage gather + HERTransform) and the ratio to the smallest fill.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+
+from rgcrl_trl.envs import GoalReward
+from rgcrl_trl.her import make_her_replay_buffer
+
+T, OBS, GOAL, ACT = 50, 19, 3, 4
+
+
+def random_episodes(n: int) -> TensorDict:
+    def z(*shape, dtype=torch.float32):
+        return torch.randn(n, T, *shape).to(dtype) if dtype.is_floating_point else torch.zeros(n, T, *shape, dtype=dtype)
+    done = torch.zeros(n, T, 1, dtype=torch.bool)
+    done[:, -1] = True
+    return TensorDict({
+        "observation": z(OBS), "achieved_goal": z(GOAL), "desired_goal": z(GOAL), "action": z(ACT),
+        "done": z(1, dtype=torch.bool), "terminated": z(1, dtype=torch.bool), "truncated": z(1, dtype=torch.bool),
+        "next": {"observation": z(OBS), "achieved_goal": z(GOAL), "desired_goal": z(GOAL),
+                 "reward": z(1), "done": done, "terminated": z(1, dtype=torch.bool),
+                 "truncated": done.clone(), "is_success": z(1, dtype=torch.bool)},
+    }, [n, T])
+
+
+def bench(fill: int, repeats: int, batch: int = 256) -> list[float]:
+    rb = make_her_replay_buffer(GoalReward(0.05), episode_length=T, buffer_transitions=10**6,
+                                batch_size=batch)
+    n_ep = fill // T
+    chunk = 1000
+    for start in range(0, n_ep, chunk):
+        rb.extend(random_episodes(min(chunk, n_ep - start)))
+    assert len(rb) == n_ep
+    for _ in range(20):
+        rb.sample()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        rb.sample()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    rows = []
+    for fill in (10**4, 10**5, 10**6):
+        t = bench(fill, args.repeats)
+        rows.append((fill, statistics.fmean(t), statistics.median(t)))
+    base = rows[0][2]
+    print("| fill (transitions) | mean ms / batch 256 | median ms | median ratio to 1e4 |")
+    print("| --- | --- | --- | --- |")
+    for fill, mean, med in rows:
+        print(f"| {fill:.0e} | {mean:.3f} | {med:.3f} | {med / base:.2f} |")
+
+
+if __name__ == "__main__":
+    main()

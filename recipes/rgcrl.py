@@ -1,0 +1,82 @@
+"""RGCRL on panda-gym: Algorithm 2 of He & Lv (2023), end to end.
+
+    python recipes/rgcrl.py                         # Reach, 10 epochs, wandb offline
+    python recipes/rgcrl.py env.task=Push collector.epochs=200
+
+After each episode, L learning steps: sample a batch, relabel it with HER (Eq. 10), run the
+mixed attack on the relabelled batch (Eq. 3, 11: the perturbed trajectories use hindsight
+goals), then a critic step (Eq. 14), an actor step (Eq. 25) and a dual step (Eq. 26) every
+``optim.policy_delay`` critic steps, and a target update (Eq. 18). Every epoch it evaluates
+the policy clean and under the mixed attack (success rate and robustness, Fig. 4-6).
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import torch
+from torchrl.objectives import SoftUpdate
+
+from rgcrl_trl.config import load_config, validate_rgcrl
+from rgcrl_trl.models import make_actor_critic, make_exploration_policy
+from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
+from rgcrl_trl.training import LossSideAttack
+from rgcrl_trl.pipeline import (attacked_eval, make_buffer, make_collector, make_envs,
+                                make_mixed_attack, make_trainer, register_standard_hooks,
+                                setup_run, trainable)
+
+CONFIG = Path(__file__).with_name("config_rgcrl.yaml")
+
+
+def main(overrides=None):
+    # 1. config, seeds, run directory, logger
+    cfg = validate_rgcrl(load_config(CONFIG, overrides))
+    run_dir, logger = setup_run(cfg, "rgcrl")
+
+    # 2. envs, agent (goal-conditioned actor, critic twinned by the loss, shared normaliser)
+    env, eval_env = make_envs(cfg)
+    actor, critic, normalizer = make_actor_critic(env)
+    behaviour = make_exploration_policy(actor, env, cfg.collector.exploration_sigma,
+                                        cfg.collector.random_action_prob)
+
+    # 3. loss: TD3 critics (Eq. 13-18) + robust actor (Eq. 24-25) + dual variable (Eq. 26)
+    loss = RGCACLoss(actor, critic, action_spec=env.full_action_spec["action"],
+                     num_qvalue_nets=2, policy_noise=cfg.optim.policy_noise,
+                     noise_clip=cfg.optim.noise_clip, beta=cfg.rgcac.beta,
+                     lambda_init=cfg.rgcac.lambda_init, lambda_min=cfg.rgcac.lambda_min,
+                     lambda_max=cfg.rgcac.lambda_max)
+    loss.make_value_estimator(gamma=cfg.optim.gamma)
+    target_update = SoftUpdate(loss, tau=cfg.optim.tau)
+
+    # 4. the loss-side mixed attack: writes loss.tensor_keys.perturbed_observation
+    attack = make_mixed_attack(cfg.attack, actor, seed=cfg.env.seed,
+                               out_key=loss.tensor_keys.perturbed_observation)
+
+    # 5. collector (one episode per batch), HER buffer of whole episodes
+    collector = make_collector(cfg, env, behaviour)
+    buffer = make_buffer(cfg, env)
+
+    # 6. optimisers: critic, actor, dual variable; actor + lambda every policy_delay steps
+    optim_actor = torch.optim.Adam(trainable(loss.actor_network_params), lr=cfg.optim.lr_actor)
+    optim_critic = torch.optim.Adam(trainable(loss.qvalue_network_params),
+                                    lr=cfg.optim.lr_critic)
+    optim_lambda = torch.optim.Adam([loss.log_lambda], lr=cfg.rgcac.lr_lambda)
+    stepper = RGCACOptimizationStepper(optim_actor, optim_critic, optim_lambda,
+                                       policy_update_delay=cfg.optim.policy_delay)
+
+    # 7. trainer and hooks (the attack runs on every sampled, relabelled batch)
+    trainer = make_trainer(cfg, collector, loss, stepper, logger)
+    evaluation = register_standard_hooks(
+        trainer, cfg, eval_env=eval_env, actor=actor, normalizer=normalizer, buffer=buffer,
+        target_update=target_update, run_dir=run_dir, logger=logger,
+        modules={"loss": loss, "stepper": stepper},
+        optim_batch_ops=[LossSideAttack(attack, every=cfg.optim.policy_delay)],
+        extra_eval=attacked_eval(cfg, eval_env, cfg.attack))
+
+    # 8. train
+    trainer.train()
+    return evaluation
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,127 @@
+"""White-box attack with Lagrange duality (paper, Sec. III-A-2, Eq. 5-9).
+
+Solves ``max_Delta f(Delta, s, g, pi)  s.t.  ||Delta - Delta_bar||_1 <= delta`` (Eq. 5) for
+every sample of a batch, with one dual variable per constraint (``alpha^m`` for the
+multiplicative ball, ``alpha^a`` for the additive one), by ``J`` simultaneous steps
+
+    Delta_{j+1} = Delta_j + eta_j * grad_Delta L(Delta_j, alpha_j)          (Eq. 8, ascent)
+    alpha_{j+1} = max(0, alpha_j - xi * grad_alpha L(Delta_j, alpha_j))     (Eq. 9, descent)
+
+then an exact projection onto the budget, so the result is always feasible.
+
+Choices the paper leaves open (GUIDE Sec. 3; defaults in brackets):
+
+* Sign of the Lagrangian. Eq. 6 as printed, ``L = f + alpha (||Delta - Delta_bar||_1 - delta)``,
+  makes ``min_{alpha >= 0}`` of Eq. 7 unbounded below at every feasible ``Delta`` and rewards
+  violations in Eq. 8. We use the standard sign for a maximisation,
+  ``L = f - alpha (||Delta - Delta_bar||_1 - delta)``, so Eq. 9 reads
+  ``alpha <- max(0, alpha + xi (||Delta - Delta_bar||_1 - delta))``: the dual *rises* while the
+  constraint is violated and pulls ``Delta`` back (``-alpha sign(Delta - Delta_bar)``).
+* Start point [random, uniform inside the budget]: ``grad f`` is undefined at
+  ``Delta = Delta_bar`` (``f`` is a norm that is 0 there). ``alpha_0 = 0``.
+* Step rule [``step_rule="normalized"``, ``step_size=0.25``]. Budgets are in raw units, so the
+  magnitude of ``grad f`` depends on the task's units, on the block and on the policy's
+  normaliser. Measured on Reach (random actor, normaliser fitted on its rollout, feature std
+  0.01-0.03, ``delta = (0.05, 0.01)``): ``||grad_{Delta^a} f||_1 ~ 14`` and
+  ``||grad_{Delta^m} f||_1 ~ 0.45``, so one Eq. 8 step with ``eta = 0.01`` moves
+  ``Delta^a`` by ~14x its budget and ``Delta^m`` by ~0.1x its budget (with an unfitted
+  normaliser: ~0.16 and ~0.01, i.e. ~0.16x and ~0.002x). A single raw ``eta`` cannot fit
+  both blocks: it either barely moves ``Delta`` or jumps far outside the ball. The default
+  keeps the *direction* of Eq. 8 and adapts its learning rate per sample and per block ``b``:
+  ``eta_j = step_size * delta_b / ||grad_b L||_1``, i.e. every step moves ``step_size`` of
+  the budget (L1) along ``grad L``; the constraint is normalised
+  the same way (``||Delta_b - Delta_bar_b||_1 / delta_b - 1``), so ``alpha`` is unitless and
+  ``xi = 0.01`` means the same thing for every budget. ``step_rule="paper"`` is Eq. 6-9
+  literally, with ``eta = 0.01`` and ``xi = 0.01`` in raw units.
+* Iterates are not projected between steps [``project_every_step=False``]; with ``J = 10``
+  and ``xi = 0.01`` the dual moves little, so feasibility really comes from the final
+  projection (set ``project_every_step=True`` for projected gradient ascent; with
+  ``step_size=1.0`` it was 15-65% stronger on untrained policies, see ``docs/attacks.md``).
+
+What it does not do: no restarts, no line search, and it returns the last (projected)
+iterate, not the best one seen. Gradients are taken w.r.t. ``Delta`` only; the policy's
+parameters and their ``.grad`` are never touched.
+"""
+from __future__ import annotations
+
+import torch
+
+from .base import DeltaAttack
+
+__all__ = ["WhiteBoxAttack"]
+
+STEP_RULES = ("normalized", "paper")
+
+
+class WhiteBoxAttack(DeltaAttack):
+    """Eq. 5-9 white-box attack (see the module docstring for the step rule).
+
+    Args:
+        policy, delta_m, delta_a: see :class:`~rgcrl_trl.attacks.base.DeltaAttack`.
+        steps: ``J`` (default 10).
+        eta: ``eta`` of Eq. 8 for ``step_rule="paper"`` (default 0.01, Table I).
+        xi: ``xi`` of Eq. 9 (default 0.01).
+        step_rule: ``"normalized"`` (default) or ``"paper"``.
+        step_size: L1 length of a step as a fraction of the budget (``"normalized"`` only).
+        project_every_step: project after every step (default False: only at the end).
+        random_start: uniform start inside the budget (default True); else ``Delta_bar``.
+
+    After a call, ``last_alpha`` holds the final duals, shape ``(N, 2 * n_keys)``.
+
+    Example:
+        >>> attack = WhiteBoxAttack(actor, delta_m=0.05, delta_a=0.01, seed=0)  # doctest: +SKIP
+        >>> with torch.no_grad():                                                # doctest: +SKIP
+        ...     td = attack(batch)   # batch["observation_perturbed"] is s~
+    """
+
+    def __init__(self, policy, delta_m: float = 0.05, delta_a: float = 0.01, *,
+                 steps: int = 10, eta: float = 0.01, xi: float = 0.01,
+                 step_rule: str = "normalized", step_size: float = 0.25,
+                 project_every_step: bool = False, random_start: bool = True, **kwargs):
+        super().__init__(policy, delta_m, delta_a, **kwargs)
+        if not (isinstance(steps, int) and steps >= 0):
+            raise ValueError(f"steps must be an int >= 0, got {steps!r}")
+        if step_rule not in STEP_RULES:
+            raise ValueError(f"step_rule must be one of {STEP_RULES}, got {step_rule!r}")
+        for name, v in (("eta", eta), ("xi", xi), ("step_size", step_size)):
+            if not (float(v) >= 0 and float(v) < float("inf")):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        self.steps, self.eta, self.xi = steps, float(eta), float(xi)
+        self.step_rule, self.step_size = step_rule, float(step_size)
+        self.project_every_step, self.random_start = bool(project_every_step), bool(random_start)
+        self.last_alpha: torch.Tensor | None = None
+
+    def _search(self, flat, obs, clean_action, dims):
+        P, n, dev = self.perturbation, flat.shape[0], flat.device
+        radii = P.radii(dims, dev)                    # (n_blocks,)
+        active = radii > 0
+        safe_r = torch.where(active, radii, torch.ones_like(radii))
+        active_vec = P.block_expand(active.float().expand(n, -1), dims)
+        normalized = self.step_rule == "normalized"
+        delta = (P.sample(n, dims, generator=self.generator, device=dev) if self.random_start
+                 else P.zeros(n, dims, device=dev))
+        alpha = torch.zeros(n, radii.numel(), device=dev)
+        for _ in range(self.steps):
+            d = delta.detach().requires_grad_(True)
+            f = self._f(flat, obs, d, dims, clean_action)
+            (grad_f,) = torch.autograd.grad(f.sum(), d)
+            with torch.no_grad():
+                norms = P.norms(d, dims)
+                if normalized:   # constraint ||Delta_b - Delta_bar_b||_1 / delta_b - 1 <= 0
+                    g = torch.where(active, norms / safe_r - 1, torch.zeros_like(norms))
+                    dg = P.block_expand(alpha / safe_r, dims) * torch.sign(d)
+                else:            # constraint ||Delta_b - Delta_bar_b||_1 - delta_b <= 0
+                    g = torch.where(active, norms - radii, torch.zeros_like(norms))
+                    dg = P.block_expand(alpha, dims) * torch.sign(d)
+                grad_L = grad_f - dg                              # L = f - alpha * g   (Eq. 6)
+                if normalized:
+                    gn = P.block_expand(P.block_sum(grad_L.abs(), dims).clamp_min(1e-20), dims)
+                    lr = self.step_size * P.radius_vector(dims, dev) / gn
+                else:
+                    lr = self.eta
+                delta = d.detach() + lr * grad_L * active_vec      # Eq. 8 (ascent)
+                alpha = (alpha + self.xi * g).clamp_min(0)          # Eq. 9: alpha - xi dL/dalpha
+                if self.project_every_step:
+                    delta = P.project(delta, dims)
+        self.last_alpha = alpha
+        return P.project(delta.detach(), dims)

@@ -1,0 +1,128 @@
+"""``make_*`` factories shared by every recipe (TorchRL sota-implementations' utils.py style).
+
+Each recipe differs only in its loss, its optimisation stepper and, for RGCRL, the loss-side
+attack; everything else (run directory and logger, envs, agent, collector, HER buffer,
+trainer, standard hooks) is built here from the shared config sections.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torchrl.collectors import Collector
+from torchrl.trainers import TargetNetUpdaterHook, Trainer
+
+from rgcrl_trl.envs import goal_reward_fn, make_env
+from rgcrl_trl.evaluate import evaluate_policy
+from rgcrl_trl.her import make_her_replay_buffer
+from rgcrl_trl.training import (EpisodeReplay, EpochEvaluation, FinalArtifacts, NormalizerHook,
+                                TrainLog, cfg_to_dict, make_logger)
+
+EVAL_SEED_OFFSET = 10_000
+
+
+def setup_run(cfg, method: str):
+    """Threads, global seed, ``(run_dir, logger)`` for ``<out_dir>/<exp_name>``."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.env.seed)
+    exp_name = cfg.logger.exp_name or f"{method}_{cfg.env.task}_s{cfg.env.seed}"
+    run_dir = Path(cfg.logger.out_dir) / exp_name
+    return run_dir, make_logger(cfg, run_dir, exp_name)
+
+
+def make_envs(cfg):
+    """``(train_env, eval_env)``; the evaluation env has its own seed."""
+    T = cfg.env.episode_steps
+    env = make_env(cfg.env.task, seed=cfg.env.seed, max_episode_steps=T)
+    eval_env = make_env(cfg.env.task, seed=cfg.env.seed + EVAL_SEED_OFFSET, max_episode_steps=T)
+    return env, eval_env
+
+
+def total_frames(cfg) -> int:
+    return cfg.collector.epochs * cfg.collector.episodes_per_epoch * cfg.env.episode_steps
+
+
+def make_collector(cfg, env, policy) -> Collector:
+    """One whole episode per batch (``frames_per_batch = T``), so a batch is one buffer element."""
+    return Collector(env, policy, frames_per_batch=cfg.env.episode_steps,
+                     total_frames=total_frames(cfg), auto_register_policy_transforms=False)
+
+
+def make_buffer(cfg, env):
+    return make_her_replay_buffer(goal_reward_fn(env), episode_length=cfg.env.episode_steps,
+                                  buffer_transitions=cfg.replay.buffer_transitions,
+                                  batch_size=cfg.replay.batch_size,
+                                  relabel_ratio=cfg.replay.relabel_ratio,
+                                  strategy=cfg.replay.her_strategy)
+
+
+def trainable(params):
+    """The tensors of a TensorDictParams that an optimiser should update."""
+    return [p for p in params.values(True, True) if p.requires_grad]
+
+
+def make_trainer(cfg, collector, loss, stepper, logger) -> Trainer:
+    """A torchrl Trainer running ``L = collector.learning_steps`` steps after each episode."""
+    return Trainer(collector=collector, total_frames=total_frames(cfg), frame_skip=1,
+                   optim_steps_per_batch=cfg.collector.learning_steps, loss_module=loss,
+                   optimization_stepper=stepper, logger=logger, log_interval=0,
+                   progress_bar=cfg.logger.progress_bar, auto_log_optim_steps=False)
+
+
+def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer, target_update,
+                            run_dir, logger, modules: dict, optim_batch_ops=(), extra_eval=None):
+    """Normaliser, HER replay, (recipe-specific ``optim_batch_ops`` on each sampled batch, e.g.
+    the loss-side attack), target update after every learning step (Eq. 18), train/eval
+    logging, and the final checkpoint + summary. Returns the :class:`EpochEvaluation`."""
+    T = cfg.env.episode_steps
+    NormalizerHook(normalizer).register(trainer)
+    EpisodeReplay(buffer).register(trainer)
+    for op in optim_batch_ops:
+        trainer.register_op("process_optim_batch", op)
+    trainer.register_op("post_optim", TargetNetUpdaterHook(target_update))
+    TrainLog().register(trainer)
+    evaluation = EpochEvaluation(eval_env, actor, episodes=cfg.eval.episodes, episode_steps=T,
+                                 episodes_per_epoch=cfg.collector.episodes_per_epoch,
+                                 every_epochs=cfg.eval.every_epochs, extra=extra_eval,
+                                 progress_path=run_dir / "progress.json")
+    evaluation.register(trainer)
+
+    def final_eval():
+        out = evaluate_policy(eval_env, actor, cfg.eval.final_episodes, T)
+        for prefix, fn in (extra_eval or {}).items():
+            out.update({f"{prefix}/{k}": v for k, v in fn(actor, cfg.eval.final_episodes).items()})
+        return out
+
+    FinalArtifacts(
+        run_dir, cfg_to_dict(cfg), modules={"actor": actor, "normalizer": normalizer, **modules},
+        evaluation=evaluation, final_eval=final_eval,
+        counters=lambda: {"collected_frames": trainer.collected_frames,
+                          "optim_steps": trainer._optim_count},
+        logger=logger,
+    ).register(trainer)
+    return evaluation
+
+
+def make_mixed_attack(cfg_attack, policy, *, seed: int | None = None, out_key=None):
+    """The mixed attack of Eq. 3 from an ``attack`` config section."""
+    from rgcrl_trl.attacks import make_attack
+
+    kwargs = {} if out_key is None else {"out_keys": [out_key]}
+    return make_attack(
+        "mixed", policy, seed=seed, delta_m=cfg_attack.delta_m, delta_a=cfg_attack.delta_a,
+        omega=cfg_attack.omega,
+        whitebox={"steps": cfg_attack.whitebox_steps, "eta": cfg_attack.eta, "xi": cfg_attack.xi},
+        blackbox={"iterations": cfg_attack.blackbox_iterations, "beta": cfg_attack.ucb_beta},
+        **kwargs)
+
+
+def attacked_eval(cfg, eval_env, attack_section, seed_offset: int = 1):
+    """``{"eval_attacked": fn(policy, episodes)}``: success and robustness under the mixed
+    attack (Fig. 4), on the evaluation env, with its own seeded attack."""
+    from rgcrl_trl.evaluate import evaluate_under_attack
+
+    def fn(policy, episodes):
+        attack = make_mixed_attack(attack_section, policy, seed=cfg.env.seed + seed_offset)
+        return evaluate_under_attack(eval_env, policy, attack, episodes, cfg.env.episode_steps)
+
+    return {"eval_attacked": fn}

@@ -1,0 +1,451 @@
+"""Tests of rgcrl_trl.attacks: budgets, projection, strength, gradients, seeding, faces."""
+from __future__ import annotations
+
+import math
+
+import gpytorch
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from rgcrl_trl.attacks import (
+    ATTACKS, BlackBoxAttack, CriticAttack, MixedAttack, ObservationAttack, PerturbationSet,
+    PGDAttack, PolicyDivergence, RandomAttack, WhiteBoxAttack, make_attack, project_l1_ball,
+    sample_l1_ball)
+from rgcrl_trl.attacks.blackbox import _BatchGP
+
+torch.set_num_threads(1)
+FAST = dict(steps=3)           # white-box / critic / pgd
+FAST_BB = dict(iterations=4, n_candidates=16)
+
+
+# --------------------------------------------------------------------------- helpers
+class _Actor(nn.Module):
+    def __init__(self, obs_dim, goal_dim, act_dim, hidden):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(obs_dim + goal_dim, hidden), nn.Tanh(),
+                                 nn.Linear(hidden, act_dim), nn.Tanh())
+
+    def forward(self, obs, goal):
+        return self.net(torch.cat([obs, goal], -1))
+
+
+class _Critic(nn.Module):
+    def __init__(self, obs_dim, goal_dim, act_dim, hidden):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(obs_dim + goal_dim + act_dim, hidden), nn.Tanh(),
+                                 nn.Linear(hidden, 1))
+
+    def forward(self, obs, goal, action):
+        return self.net(torch.cat([obs, goal, action], -1))
+
+
+def small_policy(obs_dim=4, goal_dim=2, act_dim=2, hidden=16, seed=0, scale=3.0):
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        actor = _Actor(obs_dim, goal_dim, act_dim, hidden)
+        with torch.no_grad():
+            actor.net[0].weight.mul_(scale)  # sensitive enough for small budgets
+        critic = _Critic(obs_dim, goal_dim, act_dim, hidden)
+    return (TensorDictModule(actor, ["observation", "desired_goal"], ["action"]),
+            TensorDictModule(critic, ["observation", "desired_goal", "action"],
+                             ["state_action_value"]))
+
+
+def batch_td(lead=(8,), obs_dim=4, goal_dim=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(observation=torch.randn(*lead, obs_dim, generator=g),
+                      desired_goal=torch.randn(*lead, goal_dim, generator=g),
+                      batch_size=list(lead))
+
+
+def build(name, actor, critic, dm, da, seed=0, obs_dim=4):
+    std = torch.linspace(0.5, 2.0, obs_dim)
+    cfg = dict(delta_m=dm, delta_a=da)
+    if name in ("whitebox", "critic"):
+        cfg.update(FAST)
+    if name == "blackbox":
+        cfg.update(FAST_BB)
+    if name == "mixed":
+        cfg.update(whitebox=FAST, blackbox=FAST_BB, omega=0.5, draw="sample")
+    if name == "pgd":
+        cfg = dict(eps=dm, steps=3)
+    return make_attack(name, actor, seed=seed, critic=critic, std=std, **cfg), std
+
+
+def bound(r):
+    return r * (1 + 1e-5) + 1e-6
+
+
+@pytest.fixture(scope="module")
+def reach():
+    """A Reach env, a make_actor_critic policy with its normaliser fitted on a rollout."""
+    from rgcrl_trl.envs import make_env
+    from rgcrl_trl.models import make_actor_critic
+    torch.manual_seed(0)
+    env = make_env("Reach", seed=0)
+    actor, critic, normalizer = make_actor_critic(env)
+    with torch.no_grad():
+        rollout = env.rollout(160, actor, break_when_any_done=False)
+    normalizer.update(rollout)
+    states = rollout[:128].select("observation", "desired_goal").clone()
+    return env, actor, critic, normalizer, states
+
+
+# --------------------------------------------------------------------------- projection
+def test_projection_known_cases():
+    x = torch.tensor([[3.0, 1.0], [0.5, -0.25], [-2.0, 2.0], [1.0, 1.0]])
+    r = torch.tensor([2.0, 1.0, 1.0, 0.0])
+    out = project_l1_ball(x, r)
+    expected = torch.tensor([[2.0, 0.0], [0.5, -0.25], [-0.5, 0.5], [0.0, 0.0]])
+    torch.testing.assert_close(out, expected)
+
+
+def _bisection_projection(x: torch.Tensor, r: float) -> torch.Tensor:
+    """Independent reference: theta solving sum(max(|x| - theta, 0)) = r by bisection."""
+    x = x.double()
+    if x.abs().sum() <= r:
+        return x
+    lo, hi = 0.0, float(x.abs().max())
+    for _ in range(200):
+        mid = (lo + hi) / 2
+        if (x.abs() - mid).clamp_min(0).sum() > r:
+            lo = mid
+        else:
+            hi = mid
+    return x.sign() * (x.abs() - hi).clamp_min(0)
+
+
+@settings(max_examples=20, deadline=None)
+@given(d=st.integers(1, 12), n=st.integers(1, 6), r=st.floats(0, 3), seed=st.integers(0, 10**6),
+       scale=st.floats(0.01, 10))
+def test_projection_properties(d, n, r, seed, scale):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, d, generator=g, dtype=torch.float64) * scale
+    w = project_l1_ball(x, r)
+    assert (w.abs().sum(-1) <= r * (1 + 1e-9) + 1e-12).all()                  # inside the ball
+    torch.testing.assert_close(project_l1_ball(w, r), w)                      # idempotent
+    for i in range(n):                                                        # = brute force
+        torch.testing.assert_close(w[i], _bisection_projection(x[i], r), atol=1e-9, rtol=1e-9)
+    # closest point: no feasible point is nearer to x
+    y = sample_l1_ball((n, 64), d, r, generator=g, dtype=torch.float64)
+    assert ((x.unsqueeze(1) - y).norm(dim=-1) >= (x - w).norm(dim=-1, keepdim=True) - 1e-9).all()
+
+
+def test_projection_batched_radius_and_inside_unchanged():
+    x = torch.randn(3, 4, 5)
+    r = torch.rand(3, 4) * 3
+    w = project_l1_ball(x, r)
+    assert w.shape == x.shape
+    inside = x.abs().sum(-1) <= r
+    assert torch.equal(w[inside], x[inside])
+    assert (w.abs().sum(-1) <= bound(r)).all()
+
+
+def test_sample_l1_ball_inside_and_boundary():
+    g = torch.Generator().manual_seed(0)
+    x = sample_l1_ball((2000,), 6, 0.3, generator=g)
+    assert (x.abs().sum(-1) <= bound(0.3)).all()
+    # uniform in the ball: ||x||_1 / r ~ Beta(d, 1), mean d / (d + 1)
+    assert abs(float(x.abs().sum(-1).mean() / 0.3) - 6 / 7) < 0.01
+    b = sample_l1_ball((100,), 6, 0.3, generator=g, boundary=True)
+    torch.testing.assert_close(b.abs().sum(-1), torch.full((100,), 0.3))
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), "x"])
+def test_bad_budget_raises_naming_value(bad):
+    with pytest.raises(ValueError, match="delta_m"):
+        PerturbationSet(delta_m=bad, delta_a=0.1)
+    with pytest.raises(ValueError, match="delta_a"):
+        WhiteBoxAttack(small_policy()[0], delta_m=0.1, delta_a=bad)
+    with pytest.raises(ValueError, match="eps"):
+        PGDAttack(small_policy()[0], torch.ones(4), eps=bad)
+
+
+# --------------------------------------------------------------------------- budgets
+@pytest.mark.parametrize("name", sorted(ATTACKS))
+@settings(max_examples=10, deadline=None)
+@given(obs_dim=st.integers(1, 6),
+       goal_dim=st.integers(1, 3), lead=st.lists(st.integers(1, 4), min_size=0, max_size=2),
+       dm=st.sampled_from([0.0, 0.01, 0.3]), da=st.sampled_from([0.0, 0.02, 1.0]),
+       seed=st.integers(0, 1000))
+def test_every_attack_stays_in_budget(name, obs_dim, goal_dim, lead, dm, da, seed):
+    actor, critic = small_policy(obs_dim, goal_dim, 2, hidden=8, seed=seed)
+    attack, std = build(name, actor, critic, dm, da, seed=seed, obs_dim=obs_dim)
+    td = batch_td(tuple(lead), obs_dim, goal_dim, seed=seed)
+    s = td["observation"]
+    with torch.no_grad():
+        s_t = attack.perturb(td)["observation"]
+    assert s_t.shape == s.shape and torch.isfinite(s_t).all()
+    if name == "pgd":
+        assert ((s_t - s).abs() <= bound(dm * std)).all()
+        return
+    delta = attack.last_delta
+    assert delta.shape == (*lead, 2 * obs_dim)
+    P = attack.perturbation if name != "mixed" else attack.whitebox.perturbation
+    flat = delta.reshape(-1, 2 * obs_dim)
+    norms = P.norms(flat, (obs_dim,))
+    assert (norms[:, 0] <= bound(dm)).all() and (norms[:, 1] <= bound(da)).all()
+    expected = P.apply({"observation": s.reshape(-1, obs_dim)}, flat, (obs_dim,))
+    torch.testing.assert_close(s_t.reshape(-1, obs_dim), expected["observation"])
+
+
+@pytest.mark.parametrize("name", sorted(ATTACKS))
+def test_zero_budget_is_identity(name):
+    actor, critic = small_policy()
+    attack, _ = build(name, actor, critic, 0.0, 0.0)
+    td = batch_td((5,))
+    with torch.no_grad():
+        out = attack.perturb(td)["observation"]
+    assert torch.equal(out, td["observation"])
+
+
+# --------------------------------------------------------------------------- strength
+def test_whitebox_beats_uniform_random(reach):
+    _, actor, _, _, states = reach
+    wb = WhiteBoxAttack(actor, 0.05, 0.01, seed=0)
+    rnd = RandomAttack(actor, 0.05, 0.01, seed=0)
+    with torch.no_grad():
+        f_wb = wb.divergence(states, wb.perturb(states))
+        f_rnd = rnd.divergence(states, rnd.perturb(states))
+    assert f_wb.mean() > 2 * f_rnd.mean()       # measured: ~3.8x
+    assert (f_wb > f_rnd).float().mean() > 0.8
+
+
+def test_whitebox_paper_step_rule_runs_and_is_feasible(reach):
+    _, actor, _, _, states = reach
+    wb = WhiteBoxAttack(actor, 0.05, 0.01, seed=0, step_rule="paper")
+    with torch.no_grad():
+        wb.perturb(states)
+    assert wb.perturbation.is_feasible(wb.last_delta, (6,)).all()
+
+
+def test_whitebox_dual_rises_only_when_violated():
+    actor, _ = small_policy()
+    td = batch_td((16,))
+    # big steps leave the ball: the duals must become positive
+    wb = WhiteBoxAttack(actor, 0.1, 0.1, seed=0, steps=5, step_size=2.0)
+    with torch.no_grad():
+        wb.perturb(td)
+    assert (wb.last_alpha > 0).all()
+    # with projection after every step the constraint is never violated: duals stay ~0
+    wb = WhiteBoxAttack(actor, 0.1, 0.1, seed=0, steps=5, step_size=2.0, project_every_step=True)
+    with torch.no_grad():
+        wb.perturb(td)
+    assert (wb.last_alpha < 1e-6).all()   # (float rounding of the projected norm)
+
+
+def test_blackbox_beats_random_search_at_equal_queries(reach):
+    _, actor, _, _, states = reach
+    bb = BlackBoxAttack(actor, 0.05, 0.01, seed=0, iterations=10)
+    rs = RandomAttack(actor, 0.05, 0.01, seed=0, n_samples=10)
+    with torch.no_grad():
+        c0 = bb.n_policy_calls
+        f_bb = bb.divergence(states, bb.perturb(states))
+        q_bb = bb.n_policy_calls - c0 - 2   # minus divergence(): 2 calls
+        c0 = rs.n_policy_calls
+        f_rs = rs.divergence(states, rs.perturb(states))
+        q_rs = rs.n_policy_calls - c0 - 2
+    assert q_bb == q_rs == 11            # 10 probes + the clean action, batched
+    assert f_bb.mean() > 1.2 * f_rs.mean()      # measured: ~1.4x
+    # also against random search on the balls' boundary (where uniform draws are weakest)
+    rs_b = RandomAttack(actor, 0.05, 0.01, seed=0, n_samples=10, boundary=True)
+    with torch.no_grad():
+        f_rs_b = rs_b.divergence(states, rs_b.perturb(states))
+    assert f_bb.mean() > 1.1 * f_rs_b.mean()
+    torch.testing.assert_close(bb.last_f, f_bb)  # returns the best probe it evaluated
+
+
+def test_gp_posterior_matches_gpytorch():
+    torch.manual_seed(0)
+    n, i, c, d = 3, 5, 7, 4
+    x, y, xc = torch.rand(n, i, d), torch.randn(n, i), torch.rand(n, c, d)
+    lik = gpytorch.likelihoods.GaussianLikelihood(batch_shape=torch.Size([n]))
+    model = _BatchGP(x, y, lik, torch.Size([n]))
+    model.covar_module.base_kernel.lengthscale = 0.7
+    lik.noise = 1e-3
+    model.eval()
+    lik.eval()
+    with torch.no_grad():
+        ref = model(xc.transpose(0, 1).unsqueeze(-2))  # q=1 posterior per candidate
+        mean, var = BlackBoxAttack._posterior(model, lik, x, y, xc)
+    torch.testing.assert_close(mean, ref.mean.squeeze(-1).T, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(var, ref.variance.squeeze(-1).T, atol=1e-4, rtol=1e-4)
+
+
+def test_critic_attack_lowers_q():
+    actor, critic = small_policy()
+    td = batch_td((32,))
+    attack = CriticAttack(actor, critic, 0.3, 0.3, seed=0, steps=5)
+    with torch.no_grad():
+        s_t = attack.perturb(td)["observation"]
+        q_clean = critic(td.clone().update(actor(td.clone())))["state_action_value"]
+        a_t = actor(td.clone().set("observation", s_t))["action"]
+        q_att = critic(td.clone().set("action", a_t))["state_action_value"]
+    assert q_att.mean() < q_clean.mean()
+
+
+# --------------------------------------------------------------------------- gradients
+@pytest.mark.parametrize("name", ["whitebox", "blackbox", "mixed", "pgd", "critic"])
+@pytest.mark.parametrize("mode", ["no_grad", "inference_mode", "grad"])
+def test_no_gradient_reaches_the_policy(name, mode):
+    actor, critic = small_policy()
+    attack, _ = build(name, actor, critic, 0.2, 0.2)
+    before = [p.detach().clone() for p in [*actor.parameters(), *critic.parameters()]]
+    ctx = {"no_grad": torch.no_grad, "inference_mode": torch.inference_mode,
+           "grad": torch.enable_grad}[mode]
+    with ctx():
+        td = batch_td((6,))
+        out = attack(td)
+    assert not out["observation_perturbed"].requires_grad
+    for p, b in zip([*actor.parameters(), *critic.parameters()], before):
+        assert p.grad is None
+        assert torch.equal(p, b)
+    assert not (out["observation_perturbed"] == td["observation"]).all()
+    assert list(attack.parameters()) == [] and attack.state_dict() == {}
+
+
+# --------------------------------------------------------------------------- seeding
+@pytest.mark.parametrize("name", sorted(ATTACKS))
+def test_seeded_runs_repeat_exactly(name):
+    actor, critic = small_policy()
+    td = batch_td((6,))
+    outs = []
+    for _ in range(2):
+        attack, _ = build(name, actor, critic, 0.2, 0.2, seed=123)
+        with torch.no_grad():
+            outs.append([attack.perturb(td)["observation"] for _ in range(3)])
+    for a, b in zip(*outs):
+        assert torch.equal(a, b)
+    # a torch.Generator works too, and torch.manual_seed governs the default
+    g1, g2 = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
+    a1 = make_attack("random", actor, generator=g1, delta_m=0.2, delta_a=0.2).perturb(td)
+    a2 = make_attack("random", actor, generator=g2, delta_m=0.2, delta_a=0.2).perturb(td)
+    torch.manual_seed(3)
+    b1 = make_attack("random", actor, delta_m=0.2, delta_a=0.2).perturb(td)
+    torch.manual_seed(3)
+    b2 = make_attack("random", actor, delta_m=0.2, delta_a=0.2).perturb(td)
+    assert torch.equal(a1["observation"], a2["observation"])
+    assert torch.equal(b1["observation"], b2["observation"])
+
+
+# --------------------------------------------------------------------------- mixed
+def test_mixed_draws_and_records_kind():
+    actor, _ = small_policy()
+    td = batch_td((4,))
+    wb = RandomAttack(actor, 0.1, 0.1, seed=1)   # cheap stand-ins: the mix is what is tested
+    bb = RandomAttack(actor, 0.1, 0.1, seed=2, boundary=True)
+    for omega, kind in ((0.0, "whitebox"), (1.0, "blackbox")):
+        m = MixedAttack(wb, bb, omega, seed=0)
+        m.perturb(td)
+        assert m.last_kind == kind and m.last_blackbox.shape == (4,)
+    m = MixedAttack(wb, bb, 0.1, seed=0, kind_key="attack_blackbox")
+    kinds = []
+    for _ in range(400):
+        out = m(td.clone())
+        kinds.append(m.last_kind)
+        assert out["attack_blackbox"].shape == (4, 1)
+        assert out["attack_blackbox"].all() == (m.last_kind == "blackbox")
+    assert set(kinds) == {"whitebox", "blackbox"}               # one kind per call
+    assert abs(kinds.count("blackbox") / 400 - 0.1) < 0.05
+    m = MixedAttack(wb, bb, 0.5, seed=0, draw="sample")
+    out = m.perturb(batch_td((64,)))
+    assert m.last_kind == "both" and 0 < m.last_blackbox.sum() < 64
+    on_boundary = bb.perturbation.norms(m.last_delta, (4,))[:, 0] > 0.1 * (1 - 1e-4)
+    assert torch.equal(on_boundary, m.last_blackbox)            # each sample got its own kind
+
+
+# --------------------------------------------------------------------------- faces
+def test_loss_side_module_keeps_clean_observation():
+    actor, _ = small_policy()
+    td = batch_td((2, 3))                                        # [B, T] leading shape works
+    clean = td["observation"].clone()
+    attack = make_attack("whitebox", actor, seed=0, delta_m=0.1, delta_a=0.1, steps=2)
+    out = attack(td)
+    assert out is td and torch.equal(td["observation"], clean)
+    assert td["observation_perturbed"].shape == clean.shape
+    assert not torch.equal(td["observation_perturbed"], clean)
+    assert attack.in_keys == ["observation", "desired_goal"]
+    assert attack.out_keys == ["observation_perturbed"]
+    custom = make_attack("random", actor, seed=0, out_keys=["s_tilde"], delta_key="delta")
+    out = custom(batch_td((3,)))
+    assert "s_tilde" in out.keys() and out["delta"].shape == (3, 8)
+    torch.testing.assert_close(out["s_tilde"], custom.perturbation.apply(
+        {"observation": out["observation"]}, out["delta"], (4,))["observation"])
+    with pytest.raises(ValueError, match="delta_key"):
+        make_attack("pgd", actor, std=torch.ones(4), delta_key="delta")
+
+
+def test_divergence_matches_eq4():
+    actor, _ = small_policy()
+    td = batch_td((5,))
+    s_t = td["observation"] + 0.1
+    f = PolicyDivergence(actor)(td, {"observation": s_t})
+    a = actor(td.clone())["action"]
+    a_t = actor(td.clone().set("observation", s_t))["action"]
+    torch.testing.assert_close(f, (a - a_t).norm(dim=-1))
+
+
+def test_observation_attack_env(reach):
+    from rgcrl_trl.envs import make_env
+    _, actor, critic, normalizer, _ = reach
+    attack = make_attack("mixed", actor, seed=0, delta_m=0.05, delta_a=0.01,
+                         whitebox=dict(steps=3), blackbox=dict(iterations=3, n_candidates=16))
+    transform = ObservationAttack(attack, divergence_key="attack_f")
+    env = TransformedEnv(make_env("Reach", seed=0), transform)
+    check_env_specs(env)
+    assert "observation_clean" in env.observation_spec.keys()
+    assert list(env.parameters()) == [] and env.state_dict() == {}
+    assert transform.policy is actor
+    with torch.no_grad():
+        r = env.rollout(5, actor, break_when_any_done=False)
+    for prefix in ((), ("next",)):                                 # reset and step outputs
+        s, s_t = r[(*prefix, "observation_clean")], r[(*prefix, "observation")]
+        assert not torch.equal(s, s_t)
+        # ||s~ - s||_1 = ||(Dm - 1) s + Da||_1 <= delta_m ||s||_inf + delta_a
+        assert ((s_t - s).abs().sum(-1) <= bound(0.05 * s.abs().amax(-1) + 0.01)).all()
+    # the reset output is perturbed too, and f recorded equals Eq. 4 on the clean state
+    td = env.reset()
+    assert not torch.equal(td["observation"], td["observation_clean"])
+    f = PolicyDivergence(actor)(td.clone().set("observation", td["observation_clean"]),
+                                {"observation": td["observation"]})
+    torch.testing.assert_close(f.reshape(1), td["attack_f"])
+
+
+def test_factory_names_and_errors():
+    actor, critic = small_policy()
+    with pytest.raises(ValueError, match="valid attacks are"):
+        make_attack("fgsm", actor)
+    with pytest.raises(ValueError, match="critic="):
+        make_attack("critic", actor)
+    with pytest.raises(ValueError, match="std="):
+        make_attack("pgd", actor)
+    with pytest.raises(ValueError, match="does not read"):
+        make_attack("random", actor, keys="achieved_goal")
+    assert sorted(ATTACKS) == sorted(
+        ["random", "gaussian", "whitebox", "blackbox", "mixed", "pgd", "critic"])
+    for name in ATTACKS:
+        a = make_attack(name, actor, critic=critic, std=torch.ones(4), seed=0)
+        assert type(a).__name__.lower().startswith(
+            {"random": "random", "gaussian": "gaussian", "whitebox": "whitebox",
+             "blackbox": "blackbox", "mixed": "mixed", "pgd": "pgd", "critic": "critic"}[name])
+    m = make_attack("mixed", actor, seed=0, delta_m=0.2, omega=0.3, whitebox=dict(steps=4),
+                    blackbox=dict(iterations=5))
+    assert m.omega == 0.3 and m.whitebox.steps == 4 and m.blackbox.iterations == 5
+    assert m.whitebox.perturbation.delta_m == m.blackbox.perturbation.delta_m == 0.2
+
+
+def test_pgd_reads_normalizer_std(reach):
+    _, actor, _, normalizer, states = reach
+    attack = make_attack("pgd", actor, std=normalizer, eps=0.1, seed=0, steps=3)
+    with torch.no_grad():
+        s_t = attack.perturb(states)["observation"]
+    std = normalizer.obs.std
+    assert ((s_t - states["observation"]).abs() <= bound(0.1 * std)).all()
+    assert math.isclose(float(((s_t - states["observation"]).abs() / std).max()), 0.1,
+                        rel_tol=1e-3)

@@ -1,0 +1,166 @@
+import copy
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.objectives import SoftUpdate, TD3Loss
+
+from rgcrl_trl.envs import make_env
+from rgcrl_trl.models import make_actor_critic
+from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
+
+B = 64
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make_env("Push", seed=0)
+
+
+def batch(env, perturb=0.05, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    obs = torch.randn(B, obs_dim, generator=g)
+    td = TensorDict({
+        "observation": obs, "desired_goal": torch.randn(B, 3, generator=g),
+        "action": torch.rand(B, 3, generator=g) * 2 - 1,
+        "observation_perturbed": obs + perturb * torch.randn(B, obs_dim, generator=g),
+        "next": {"observation": torch.randn(B, obs_dim, generator=g),
+                 "desired_goal": torch.randn(B, 3, generator=g),
+                 "reward": -torch.ones(B, 1), "done": torch.zeros(B, 1, dtype=torch.bool),
+                 "terminated": torch.zeros(B, 1, dtype=torch.bool)},
+    }, [B])
+    return td
+
+
+def make_loss(env, **kw):
+    torch.manual_seed(0)
+    actor, critic, _ = make_actor_critic(env, normalize=False)
+    loss = RGCACLoss(actor, critic, action_spec=env.full_action_spec["action"], **kw)
+    loss.make_value_estimator(gamma=0.98)
+    return loss
+
+
+def test_keys_and_shapes(env):
+    out = make_loss(env)(batch(env))
+    for key in ["loss_qvalue", "loss_actor", "loss_lambda", "lambda", "f_mean",
+                "state_action_value_actor", "pred_value", "target_value"]:
+        assert out[key].shape == (), key
+    assert out["f_mean"] > 0
+    assert not out["lambda"].requires_grad and not out["f_mean"].requires_grad
+
+
+def _lambda_after_steps(env, perturb, steps=20, beta=0.1):
+    loss = make_loss(env, beta=beta)
+    opt = torch.optim.Adam([loss.log_lambda], lr=0.05)
+    td = batch(env, perturb)
+    start = loss.lambda_.item()
+    for _ in range(steps):
+        l, meta = loss.lambda_loss(td)
+        opt.zero_grad()
+        l.backward()
+        opt.step()
+    return start, loss.lambda_.item(), meta["f_mean"].item()
+
+
+def test_lambda_rises_when_f_exceeds_beta(env):
+    start, end, f = _lambda_after_steps(env, perturb=5.0)
+    assert f > 0.1 and end > start
+
+
+def test_lambda_falls_when_f_below_beta_and_stays_positive(env):
+    start, end, f = _lambda_after_steps(env, perturb=1e-4)
+    assert f < 0.1 and end < start
+    _, end_long, _ = _lambda_after_steps(env, perturb=0.0, steps=2000)
+    assert end_long > 0  # clamped at lambda_min, never negative
+    assert end_long == pytest.approx(1e-4, rel=1e-3)
+
+
+def test_critic_target_equals_td3loss(env):
+    ours = make_loss(env)
+    td3 = TD3Loss(copy.deepcopy(ours.actor_network), copy.deepcopy(ours.qvalue_network),
+                  action_spec=env.full_action_spec["action"], loss_function="l2")
+    td3.load_state_dict({k: v for k, v in ours.state_dict().items() if "lambda" not in k})
+    td3.make_value_estimator(gamma=0.98)
+    td = batch(env, perturb=0.0)
+    torch.manual_seed(5)
+    l_ours, m_ours = ours.value_loss(td.clone())
+    torch.manual_seed(5)
+    l_td3, m_td3 = td3.value_loss(td.clone())
+    torch.testing.assert_close(m_ours["target_value"], m_td3["target_value"])
+    torch.testing.assert_close(l_ours, l_td3)
+
+
+def test_unperturbed_actor_loss_is_minus_mean_twin_q(env):
+    loss = make_loss(env)
+    td = batch(env, perturb=0.0)
+    l, meta = loss.actor_loss(td)
+    assert meta["f"].abs().max() == 0
+    torch.testing.assert_close(l, -meta["state_action_value_actor"].mean(0).mean())
+
+
+def test_robustness_term_sends_gradient_into_actor(env):
+    loss = make_loss(env)
+    td = batch(env, perturb=0.5)
+    _, f = loss.policy_divergence(td)
+    params = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
+    grads = torch.autograd.grad(f.mean(), params, allow_unused=True)
+    assert any(g is not None and g.abs().sum() > 0 for g in grads)
+    # lambda scales that gradient: the actor loss gradient changes with lambda
+    def actor_grad(log_lam):
+        loss.log_lambda.data.fill_(log_lam)
+        l, _ = loss.actor_loss(td)
+        return torch.autograd.grad(l, params[0])[0]
+    assert not torch.allclose(actor_grad(-5.0), actor_grad(2.0))
+    # and no gradient reaches the critics from the actor loss
+    l, _ = loss.actor_loss(td)
+    l.backward()
+    assert all(p.grad is None for p in loss.qvalue_network_params.values(True, True))
+
+
+def test_soft_update_leaves_lambda_alone(env):
+    loss = make_loss(env)
+    before = loss.log_lambda.detach().clone()
+    SoftUpdate(loss, tau=0.5).step()
+    assert torch.equal(loss.log_lambda.detach(), before)
+    assert not any("lambda" in k for k in loss.target_qvalue_network_params.keys(True, True))
+
+
+def test_set_keys_and_missing_key(env):
+    loss = make_loss(env)
+    td = batch(env).rename_key_("observation_perturbed", "obs_adv")
+    with pytest.raises(KeyError, match="observation_perturbed"):
+        loss(td)
+    loss.set_keys(perturbed_observation="obs_adv")
+    assert torch.isfinite(loss(td)["loss_actor"])
+
+
+def test_stepper_updates_critic_every_step_actor_and_lambda_every_second(env):
+    loss = make_loss(env)
+    opt_a = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-3)
+    opt_c = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=1e-3)
+    opt_l = torch.optim.Adam([loss.log_lambda], lr=1e-3)
+    stepper = RGCACOptimizationStepper(opt_a, opt_c, opt_l, policy_update_delay=2)
+
+    class _T:
+        loss_module = loss
+    td = batch(env, perturb=5.0)
+    actor0 = loss.actor_network_params.clone()
+    lam0 = loss.lambda_.item()
+    out1 = stepper.step(_T, td)
+    assert torch.equal(loss.actor_network_params["module", "mlp", "0", "weight"],
+                       actor0["module", "mlp", "0", "weight"])
+    assert loss.lambda_.item() == lam0
+    out2 = stepper.step(_T, td)
+    assert not torch.equal(loss.actor_network_params["module", "mlp", "0", "weight"],
+                           actor0["module", "mlp", "0", "weight"])
+    assert loss.lambda_.item() > lam0  # f > beta: lambda rises
+    assert set(out1.keys()) == set(out2.keys())
+
+
+def test_bad_arguments(env):
+    actor, critic, _ = make_actor_critic(env)
+    with pytest.raises(ValueError, match="beta"):
+        RGCACLoss(actor, critic, action_spec=env.full_action_spec["action"], beta=-0.1)
+    with pytest.raises(ValueError, match="lambda"):
+        RGCACLoss(actor, critic, action_spec=env.full_action_spec["action"], lambda_init=0.0)
