@@ -111,7 +111,8 @@ def make_mixed_attack(cfg_attack, policy, *, seed: int | None = None, out_key=No
     return make_attack(
         "mixed", policy, seed=seed, delta_m=cfg_attack.delta_m, delta_a=cfg_attack.delta_a,
         omega=cfg_attack.omega,
-        whitebox={"steps": cfg_attack.whitebox_steps, "eta": cfg_attack.eta, "xi": cfg_attack.xi},
+        whitebox={"steps": cfg_attack.whitebox_steps, "eta": cfg_attack.eta, "xi": cfg_attack.xi,
+                  "step_rule": cfg_attack.step_rule, "step_size": cfg_attack.step_size},
         blackbox={"iterations": cfg_attack.blackbox_iterations, "beta": cfg_attack.ucb_beta},
         **kwargs)
 
