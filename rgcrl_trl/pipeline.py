@@ -80,11 +80,13 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
     for op in optim_batch_ops:
         trainer.register_op("process_optim_batch", op)
     trainer.register_op("post_optim", TargetNetUpdaterHook(target_update))
-    TrainLog().register(trainer)
+    train_log = TrainLog()
+    train_log.register(trainer)
     evaluation = EpochEvaluation(eval_env, actor, episodes=cfg.eval.episodes, episode_steps=T,
                                  episodes_per_epoch=cfg.collector.episodes_per_epoch,
                                  every_epochs=cfg.eval.every_epochs, extra=extra_eval,
-                                 progress_path=run_dir / "progress.json")
+                                 progress_path=run_dir / "progress.json",
+                                 train_metrics=lambda: dict(train_log.last))
     evaluation.register(trainer)
 
     def final_eval():

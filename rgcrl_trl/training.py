@@ -87,7 +87,13 @@ class EpisodeReplay(ReplayBufferTrainer):
 
 
 class TrainLog(TrainerHookBase):
-    """Logs the learning steps' mean losses under ``train/`` (stable, prefixed names)."""
+    """Logs the learning steps' mean losses under ``train/`` (stable, prefixed names).
+
+    ``last`` keeps the latest values (the evaluation rows of the curve include them).
+    """
+
+    def __init__(self):
+        self.last: dict = {}
 
     def __call__(self, optim_steps: int, average_losses: TensorDictBase | None) -> dict:
         out = {"train/optim_steps": optim_steps}
@@ -95,6 +101,7 @@ class TrainLog(TrainerHookBase):
             for key, value in average_losses.items():
                 if isinstance(value, torch.Tensor) and value.numel() == 1:
                     out[f"train/{key}"] = float(value)
+        self.last = out
         return out
 
     def register(self, trainer: Trainer, name: str = "train_log"):
@@ -113,13 +120,15 @@ class EpochEvaluation(TrainerHookBase):
     def __init__(self, env, policy, *, episodes: int, episode_steps: int,
                  episodes_per_epoch: int, every_epochs: int = 1,
                  extra: dict[str, Callable[[Any, int], dict]] | None = None, verbose: bool = True,
-                 progress_path: str | Path | None = None):
+                 progress_path: str | Path | None = None,
+                 train_metrics: Callable[[], dict] | None = None):
         self.env, self.policy = env, policy
         self.episodes, self.episode_steps = episodes, episode_steps
         self.episodes_per_epoch, self.every_epochs = episodes_per_epoch, every_epochs
         self.extra = extra or {}
         self.verbose = verbose
         self.progress_path = progress_path  # curve rewritten (atomically) after each evaluation
+        self.train_metrics = train_metrics  # e.g. TrainLog's latest train/ values, for the curve
         self.episodes_seen = 0
         self.history: list[dict] = []
         self._t0 = time.perf_counter()
@@ -146,6 +155,8 @@ class EpochEvaluation(TrainerHookBase):
             self.env, self.policy, self.episodes, self.episode_steps).items() if k != "episodes"})
         for prefix, fn in self.extra.items():
             row.update({f"{prefix}/{k}": v for k, v in fn(self.policy, self.episodes).items()})
+        if self.train_metrics is not None:
+            row.update(self.train_metrics())
         self.eval_time += time.perf_counter() - t_eval
         row["time/elapsed_s"] = self.elapsed()
         row["time/train_env_steps_per_s"] = self.train_steps_per_s()
