@@ -27,6 +27,19 @@ eval:
   episodes: 10             # clean test episodes after every evaluated epoch
   final_episodes: 100      # test episodes of the final evaluation (paper: 100 per model)
   every_epochs: 1
+  attacked: true           # also evaluate under the mixed attack of the `attack` section
+attack:                    # the mixed attack (Eq. 3): every method is evaluated under it each epoch
+                           # (eval_attacked/*); RGCRL also trains against it (loss side)
+  delta_m: 0.002           # L1 budget of ||Delta^m - 1||_1 (calibrated on TD3-HER Reach, docs/RESULTS.md)
+  delta_a: 0.002           # L1 budget of ||Delta^a||_1, raw observation units (calibrated likewise)
+  omega: 0.1               # Table I, probability of the black-box attack
+  whitebox_steps: 10       # J (paper: not given)
+  step_rule: normalized    # white-box step: "normalized" (Eq. 8's direction, rate step_size * budget / |grad|_1) | "paper" (literal Eq. 8 with eta)
+  step_size: 0.25          # fraction of each budget per white-box step (step_rule=normalized)
+  eta: 0.01                # Table I, white-box learning rate on Delta (Eq. 8; step_rule=paper)
+  xi: 0.01                 # white-box dual learning rate (Eq. 9; paper: not given)
+  blackbox_iterations: 10  # I of Algorithm 1 (paper: not given)
+  ucb_beta: 2.0            # UCB exploration weight (paper: not given)
 logger:
   backend: wandb           # "wandb" | "csv" | "none"
   mode: offline            # "offline" (runs land in <out_dir>/<exp>/wandb, sync later) | "online"

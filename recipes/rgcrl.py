@@ -21,7 +21,7 @@ from rgcrl_trl.config import load_config, validate_rgcrl
 from rgcrl_trl.models import make_actor_critic, make_exploration_policy
 from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
 from rgcrl_trl.training import LossSideAttack
-from rgcrl_trl.pipeline import (attacked_eval, make_buffer, make_collector, make_envs,
+from rgcrl_trl.pipeline import (make_buffer, make_collector, make_envs,
                                 make_mixed_attack, make_trainer, register_standard_hooks,
                                 setup_run, trainable)
 
@@ -70,8 +70,7 @@ def main(overrides=None):
         trainer, cfg, eval_env=eval_env, actor=actor, normalizer=normalizer, buffer=buffer,
         target_update=target_update, run_dir=run_dir, logger=logger,
         modules={"loss": loss, "stepper": stepper},
-        optim_batch_ops=[LossSideAttack(attack, every=cfg.optim.policy_delay)],
-        extra_eval=attacked_eval(cfg, eval_env, cfg.attack))
+        optim_batch_ops=[LossSideAttack(attack, every=cfg.optim.policy_delay)])
 
     # 8. train
     trainer.train()

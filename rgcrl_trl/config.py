@@ -97,6 +97,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     _check(cfg.replay.batch_size <= cfg.replay.buffer_transitions, "replay.batch_size",
            cfg.replay.batch_size,
            f"must not exceed replay.buffer_transitions={cfg.replay.buffer_transitions}")
+    validate_attack(cfg.attack, "attack")
     _check(isinstance(cfg.threads, int) and cfg.threads > 0, "threads", cfg.threads, pos_int)
     return cfg
 
@@ -109,7 +110,6 @@ def validate_rgcrl(cfg: DictConfig) -> DictConfig:
     _check(0 < cfg.rgcac.lambda_min <= cfg.rgcac.lambda_init <= cfg.rgcac.lambda_max,
            "rgcac.lambda_init", cfg.rgcac.lambda_init,
            "need 0 < rgcac.lambda_min <= rgcac.lambda_init <= rgcac.lambda_max")
-    validate_attack(cfg.attack, "attack")
     return cfg
 
 

@@ -70,11 +70,13 @@ def make_trainer(cfg, collector, loss, stepper, logger) -> Trainer:
 
 
 def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer, target_update,
-                            run_dir, logger, modules: dict, optim_batch_ops=(), extra_eval=None):
+                            run_dir, logger, modules: dict, optim_batch_ops=()):
     """Normaliser, HER replay, (recipe-specific ``optim_batch_ops`` on each sampled batch, e.g.
     the loss-side attack), target update after every learning step (Eq. 18), train/eval
-    logging, and the final checkpoint + summary. Returns the :class:`EpochEvaluation`."""
+    logging, evaluation (clean, and with ``eval.attacked`` under the mixed attack of the
+    ``attack`` section), and the final checkpoint + summary. Returns the :class:`EpochEvaluation`."""
     T = cfg.env.episode_steps
+    extra_eval = attacked_eval(cfg, eval_env, cfg.attack) if cfg.eval.attacked else None
     NormalizerHook(normalizer).register(trainer)
     EpisodeReplay(buffer).register(trainer)
     for op in optim_batch_ops:
