@@ -18,10 +18,9 @@ import torch
 from torchrl.objectives import SoftUpdate
 
 from rgcrl_trl.config import load_config, validate_rgcrl
-from rgcrl_trl.models import make_actor_critic, make_exploration_policy
 from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
 from rgcrl_trl.training import LossSideAttack
-from rgcrl_trl.pipeline import (make_buffer, make_collector, make_envs,
+from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
                                 make_mixed_attack, make_trainer, register_standard_hooks,
                                 setup_run, trainable)
 
@@ -35,9 +34,7 @@ def main(overrides=None):
 
     # 2. envs, agent (goal-conditioned actor, critic twinned by the loss, shared normaliser)
     env, eval_env = make_envs(cfg)
-    actor, critic, normalizer = make_actor_critic(env)
-    behaviour = make_exploration_policy(actor, env, cfg.collector.exploration_sigma,
-                                        cfg.collector.random_action_prob)
+    actor, critic, normalizer, behaviour = make_agent(cfg, env)
 
     # 3. loss: TD3 critics (Eq. 13-18) + robust actor (Eq. 24-25) + dual variable (Eq. 26)
     loss = RGCACLoss(actor, critic, action_spec=env.full_action_spec["action"],

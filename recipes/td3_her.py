@@ -18,9 +18,8 @@ from torchrl.objectives import SoftUpdate, TD3Loss
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from rgcrl_trl.config import load_config, validate
-from rgcrl_trl.models import make_actor_critic, make_exploration_policy
-from rgcrl_trl.pipeline import (make_buffer, make_collector, make_envs, make_trainer,
-                                register_standard_hooks, setup_run, trainable)
+from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
+                                make_trainer, register_standard_hooks, setup_run, trainable)
 
 CONFIG = Path(__file__).with_name("config_td3_her.yaml")
 
@@ -32,9 +31,7 @@ def main(overrides=None):
 
     # 2. envs, agent: goal-conditioned actor, critic (twinned by the loss), shared normaliser
     env, eval_env = make_envs(cfg)
-    actor, critic, normalizer = make_actor_critic(env)
-    behaviour = make_exploration_policy(actor, env, cfg.collector.exploration_sigma,
-                                        cfg.collector.random_action_prob)
+    actor, critic, normalizer, behaviour = make_agent(cfg, env)
 
     # 3. loss: clipped double-Q with target policy smoothing (Eq. 14-17), L2 critic loss
     loss = TD3Loss(actor, critic, action_spec=env.full_action_spec["action"],

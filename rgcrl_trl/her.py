@@ -111,13 +111,17 @@ class HERTransform(Transform):
         relabel = u[2] < self.relabel_ratio
         return t, t_goal, relabel
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _check_episodes(self, tensordict: TensorDictBase, what: str) -> None:
         if tensordict.ndim < 2 or tensordict.shape[-1] != self.episode_length:
             raise ValueError(
-                f"HERTransform expects sampled episodes of shape [B, {self.episode_length}], "
-                f"got batch shape {tuple(tensordict.shape)}; store whole episodes "
-                f"(one buffer element = one episode)"
+                f"HERTransform: the replay buffer stores whole episodes of "
+                f"{self.episode_length} steps; {what} has batch shape "
+                f"{tuple(tensordict.shape)}. Write episodes as [n_episodes, "
+                f"{self.episode_length}] (e.g. collector batch.unsqueeze(0))."
             )
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._check_episodes(tensordict, "the sampled batch")
         episodes = tensordict.reshape(-1, self.episode_length)
         B = episodes.shape[0]
         t, t_goal, relabel = self._draw_steps(B, episodes.device)
@@ -137,13 +141,7 @@ class HERTransform(Transform):
 
     # -- writing side (ReplayBuffer.extend calls inv) ----------------------------------
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if tensordict.ndim < 2 or tensordict.shape[-1] != self.episode_length:
-            raise ValueError(
-                f"HERTransform: the replay buffer stores whole episodes of "
-                f"{self.episode_length} steps; got a batch of shape {tuple(tensordict.shape)}. "
-                f"Write episodes as [n_episodes, {self.episode_length}] "
-                f"(e.g. collector batch.unsqueeze(0))."
-            )
+        self._check_episodes(tensordict, "the data written")
         done = tensordict.get(self.next_done_key, None)
         if done is not None and done[..., :-1, :].any():
             raise ValueError(

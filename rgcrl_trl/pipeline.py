@@ -38,6 +38,17 @@ def make_envs(cfg):
     return env, eval_env
 
 
+def make_agent(cfg, env):
+    """``(actor, critic, normalizer, behaviour)``: goal-conditioned deterministic actor, critic
+    (twinned by the loss), shared input normaliser, and the collector's noisy policy."""
+    from rgcrl_trl.models import make_actor_critic, make_exploration_policy
+
+    actor, critic, normalizer = make_actor_critic(env)
+    behaviour = make_exploration_policy(actor, env, cfg.collector.exploration_sigma,
+                                        cfg.collector.random_action_prob)
+    return actor, critic, normalizer, behaviour
+
+
 def total_frames(cfg) -> int:
     return cfg.collector.epochs * cfg.collector.episodes_per_epoch * cfg.env.episode_steps
 
