@@ -5,7 +5,10 @@
 PickAndPlace dimensions (observation 19, goals 3, action 4), 50-step episodes. The buffer is
 filled with random episodes (contents do not affect the cost); each fill is timed on the same
 run so the ratios are comparable. Prints a markdown table: mean / median ms per sample() call
-(storage gather + HERTransform) and the ratio to the smallest fill.
+(storage gather + HERTransform) and the ratio to the smallest fill, beside a reference: the
+bare gather of the two time steps per episode that any HER sampler must read, whose growth
+with the fill is the memory hierarchy's (random reads from a 220 MB storage), not the
+algorithm's.
 """
 from __future__ import annotations
 
@@ -36,7 +39,7 @@ def random_episodes(n: int) -> TensorDict:
     }, [n, T])
 
 
-def bench(fill: int, repeats: int, batch: int = 256) -> list[float]:
+def bench(fill: int, repeats: int, batch: int = 256) -> tuple[list[float], list[float]]:
     rb = make_her_replay_buffer(GoalReward(0.05), episode_length=T, buffer_transitions=10**6,
                                 batch_size=batch)
     n_ep = fill // T
@@ -46,12 +49,19 @@ def bench(fill: int, repeats: int, batch: int = 256) -> list[float]:
     assert len(rb) == n_ep
     for _ in range(20):
         rb.sample()
-    times = []
+    times, floor = [], []
+    data = rb.storage._storage  # the [episodes, T] TensorDict behind the storage
     for _ in range(repeats):
         t0 = time.perf_counter()
         rb.sample()
         times.append((time.perf_counter() - t0) * 1e3)
-    return times
+        # reference: the least any HER sampler must read, 2 steps (transition + goal step) of
+        # `batch` random episodes, gathered straight from the storage's tensordict
+        t0 = time.perf_counter()
+        ep = torch.randint(n_ep, (batch, 1)).expand(batch, 2)
+        data[ep, torch.randint(T, (batch, 2))]
+        floor.append((time.perf_counter() - t0) * 1e3)
+    return times, floor
 
 
 def main():
@@ -63,13 +73,15 @@ def main():
     torch.manual_seed(0)
     rows = []
     for fill in (10**4, 10**5, 10**6):
-        t = bench(fill, args.repeats)
-        rows.append((fill, statistics.fmean(t), statistics.median(t)))
-    base = rows[0][2]
-    print("| fill (transitions) | mean ms / batch 256 | median ms | median ratio to 1e4 |")
-    print("| --- | --- | --- | --- |")
-    for fill, mean, med in rows:
-        print(f"| {fill:.0e} | {mean:.3f} | {med:.3f} | {med / base:.2f} |")
+        t, floor = bench(fill, args.repeats)
+        rows.append((fill, statistics.fmean(t), statistics.median(t), statistics.median(floor)))
+    base, base_floor = rows[0][2], rows[0][3]
+    print("| fill (transitions) | mean ms / batch 256 | median ms | median ratio to 1e4 | "
+          "reference 2-step gather, median ms | its ratio to 1e4 |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for fill, mean, med, fl in rows:
+        print(f"| {fill:.0e} | {mean:.3f} | {med:.3f} | {med / base:.2f} | {fl:.3f} | "
+              f"{fl / base_floor:.2f} |")
 
 
 if __name__ == "__main__":
