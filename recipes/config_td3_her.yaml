@@ -47,4 +47,4 @@ logger:
   exp_name: null           # default: <method>_<task>_s<seed>
   out_dir: runs            # checkpoint.pt and summary.json go to <out_dir>/<exp_name>/
   progress_bar: true
-threads: 2                 # torch.set_num_threads
+threads: 1                 # torch.set_num_threads (2 threads oversubscribed a shared 2-core machine: 3.5 vs ~65 env steps/s, docs/RESULTS.md)
