@@ -239,12 +239,15 @@ class FinalArtifacts(TrainerHookBase):
         self.summary: dict | None = None
 
     def __call__(self) -> None:
+        elapsed = self.evaluation.elapsed()  # training time: taken before the final evaluation
+        train_rate = self.evaluation.train_steps_per_s()
+        t_final = time.perf_counter()
         final = self.final_eval() if self.final_eval is not None else {}
+        final_eval_s = time.perf_counter() - t_final
         counters = self.counters() if self.counters is not None else {}
         ckpt = {"format": CHECKPOINT_FORMAT, "config": self.config, "counters": counters,
                 **{name: m.state_dict() for name, m in self.modules.items()}}
         atomic_torch_save(ckpt, self.run_dir / "checkpoint.pt")
-        elapsed = self.evaluation.elapsed()
         steps = self.evaluation.episodes_seen * self.evaluation.episode_steps
         self.summary = {
             "config": self.config,
@@ -253,7 +256,8 @@ class FinalArtifacts(TrainerHookBase):
             "env_steps": steps,
             "wall_time_s": elapsed,
             "eval_time_s": self.evaluation.eval_time,
-            "train_env_steps_per_s": self.evaluation.train_steps_per_s(),
+            "final_eval_s": final_eval_s,
+            "train_env_steps_per_s": train_rate,
             "curve": self.evaluation.history,
             "checkpoint": str(self.run_dir / "checkpoint.pt"),
         }
@@ -324,3 +328,42 @@ class LossSideAttack(TrainerHookBase):
     def register(self, trainer: Trainer, name: str = "loss_side_attack"):
         trainer.register_op("process_optim_batch", self)
         trainer.register_module(name, self)
+
+
+from tensordict import TensorDict  # noqa: E402
+from torchrl.trainers import DefaultOptimizationStepper, OptimizationStepper  # noqa: E402
+
+
+class SummedLossStepper(OptimizationStepper):
+    """One optimiser step on the sum of a loss's ``loss_*`` entries, with its own optimiser.
+
+    TorchRL's :class:`~torchrl.trainers.DefaultOptimizationStepper` does the same with
+    ``trainer.optimizer``; this one owns the optimiser (typically one Adam with a parameter
+    group, and learning rate, per network: actor, critic, SAC's temperature) so that
+    :func:`rgcrl_trl.pipeline.make_trainer` needs none, and checkpoints its state. Right for
+    losses whose terms touch disjoint parameters (TorchRL's ``SACLoss`` and ``DDPGLoss``
+    detach the critic in the actor loss and the log-probability in the temperature loss),
+    where one backward of the sum equals one backward per term. Returns the loss's detached
+    scalar outputs plus ``grad_norm`` (clipped when the trainer's ``clip_norm`` is set).
+    """
+
+    def __init__(self, optimizer: torch.optim.Optimizer, zero_grad_set_to_none: bool = True):
+        self.optimizer = optimizer
+        self.zero_grad_set_to_none = zero_grad_set_to_none
+
+    def step(self, trainer: Trainer, sub_batch: TensorDictBase) -> TensorDictBase:
+        losses = trainer.compute_loss(sub_batch)
+        sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
+        grad_norm = DefaultOptimizationStepper._compute_and_clip_grad_norm(
+            self.optimizer, trainer.clip_grad_norm, trainer.clip_norm)
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=self.zero_grad_set_to_none)
+        out = {k: v.detach() for k, v in losses.items() if v.numel() == 1}  # scalars only
+        out["grad_norm"] = torch.tensor(grad_norm)
+        return TensorDict(out, [])
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.optimizer.load_state_dict(state_dict["optimizer"])
