@@ -75,6 +75,9 @@ def load_policy(path, env=None):
     if env is None:
         env = make_env(cfg["env"]["task"], max_episode_steps=cfg["env"]["episode_steps"])
     actor, _, normalizer = make_actor_critic(env)
+    if "sac" in cfg:  # SAC-HER: a stochastic actor, evaluated in its deterministic mode
+        from rgcrl_trl.models import make_sac_actor
+        actor = make_sac_actor(env, normalizer)
     actor.load_state_dict(ckpt["actor"])
     if normalizer is not None:
         normalizer.load_state_dict(ckpt["normalizer"])

@@ -208,3 +208,54 @@ def make_exploration_policy(actor, env, sigma: float = 0.2, random_prob: float =
     """``TensorDictSequential(actor, ExplorationNoise)`` for the collector."""
     _, _, low, high = _dims(env, "observation", "desired_goal", action_key)
     return TensorDictSequential(actor, ExplorationNoise(low, high, sigma, random_prob, action_key))
+
+
+class GoalConditionedGaussianNet(nn.Module):
+    """``(loc, scale) = NormalParamExtractor(MLP([norm(s), norm(g)]))``: the pre-tanh Gaussian
+    of a stochastic (SAC) policy, on the same shared normaliser as the other networks."""
+
+    def __init__(self, obs_dim, goal_dim, action_dim, normalizer=None, hidden=HIDDEN,
+                 scale_mapping: str = "biased_softplus_1.0", scale_lb: float = 0.1):
+        super().__init__()
+        from torchrl.modules import NormalParamExtractor
+
+        self.__dict__["normalizer"] = normalizer  # shared, not registered (module docstring)
+        self.mlp = MLP(in_features=obs_dim + goal_dim, out_features=2 * action_dim,
+                       num_cells=list(hidden), activation_class=nn.ReLU)
+        self.extractor = NormalParamExtractor(scale_mapping=scale_mapping, scale_lb=scale_lb)
+
+    def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.normalizer is not None:
+            obs, goal = self.normalizer(obs, goal)
+        return self.extractor(self.mlp(torch.cat([obs, goal], -1)))
+
+
+def make_sac_actor(env, normalizer=None, *, hidden=HIDDEN, scale_lb: float = 0.1,
+                   obs_key="observation", goal_key="desired_goal", action_key="action"):
+    """Goal-conditioned stochastic actor for SAC: a ``ProbabilisticActor`` with a ``TanhNormal``
+    over the env's action box, reading ``observation`` + ``desired_goal`` through
+    ``normalizer`` (pass the one of :func:`make_actor_critic`, so actor and critics share it).
+
+    Writes ``loc``, ``scale`` and ``action``. Under ``ExplorationType.RANDOM`` (the collector's
+    default, and the module's default) the action is a sample; under ``DETERMINISTIC``
+    (evaluation, and every attack's :class:`~rgcrl_trl.attacks.objective.PolicyDivergence`)
+    it is ``TanhNormal.deterministic_sample``: the Gaussian's mean pushed through the tanh and
+    the affine map to ``[low, high]``, always inside the box. Scale: torchrl's sota SAC
+    defaults (``biased_softplus_1.0``, lower bound ``scale_lb`` = 0.1).
+
+    What it does not do: no log-probability is written (``SACLoss`` recomputes it from the
+    distribution), and the deterministic action is not the TanhNormal's exact mode (that has
+    no closed form; ``tanh(mean)`` is the usual SAC test-time action).
+    """
+    from torchrl.modules import ProbabilisticActor, TanhNormal
+
+    obs_dim, goal_dim, low, high = _dims(env, obs_key, goal_key, action_key)
+    net = TensorDictModule(
+        GoalConditionedGaussianNet(obs_dim, goal_dim, low.numel(), normalizer, hidden,
+                                   scale_lb=scale_lb),
+        in_keys=[obs_key, goal_key], out_keys=["loc", "scale"])
+    return ProbabilisticActor(
+        net, in_keys=["loc", "scale"], out_keys=[action_key],
+        spec=env.full_action_spec[action_key], distribution_class=TanhNormal,
+        distribution_kwargs={"low": low, "high": high, "tanh_loc": False},
+        default_interaction_type=ExplorationType.RANDOM)

@@ -23,7 +23,7 @@ def load_recipe(name):
     return module
 
 
-@pytest.mark.parametrize("recipe", ["td3_her", "rgcrl"])
+@pytest.mark.parametrize("recipe", ["td3_her", "rgcrl", "rddpg_her"])
 def test_recipe_runs_and_writes_artifacts(recipe, tmp_path):
     load_recipe(recipe).main([*TINY, f"logger.out_dir={tmp_path}", "logger.backend=wandb",
                               "logger.exp_name=run"])
@@ -40,6 +40,35 @@ def test_recipe_runs_and_writes_artifacts(recipe, tmp_path):
     assert cfg["env"]["task"] == "Reach"
     assert torch.equal(actor.state_dict()["module.mlp.0.weight"],
                        ckpt["loss"]["actor_network_params.module.mlp.0.weight"])
+
+
+def test_sac_recipe_runs_and_its_stochastic_actor_reloads(tmp_path):
+    """sac_her's actor is a ProbabilisticActor: load_policy (deterministic actor) does not
+    apply; the checkpoint rebuilds it with make_sac_actor."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from rgcrl_trl.envs import make_env
+    from rgcrl_trl.models import InputNormalizer, make_sac_actor
+
+    evaluation = load_recipe("sac_her").main([*TINY, f"logger.out_dir={tmp_path}",
+                                              "logger.backend=none", "logger.exp_name=run"])
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert [row["epoch"] for row in summary["curve"]] == [1, 2]
+    assert summary["counters"]["optim_steps"] == 4 * 3
+    assert 0.0 <= summary["final"]["eval_attacked/success_rate"] <= 1.0
+    assert 0.0 < summary["curve"][-1]["train/alpha"] < 1.0  # the temperature is tuned
+    ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert ckpt["normalizer"]["obs.count"] == 200
+    assert "optimizer" in ckpt["stepper"]
+    env = make_env("Reach", seed=0)
+    normalizer = InputNormalizer(6, 3)
+    normalizer.load_state_dict(ckpt["normalizer"])
+    actor = make_sac_actor(env, normalizer)
+    actor.load_state_dict(ckpt["actor"])
+    td = env.reset()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        torch.testing.assert_close(actor(td.clone())["action"],
+                                   evaluation.policy(td.clone())["action"])
 
 
 def test_same_seed_same_training(tmp_path):

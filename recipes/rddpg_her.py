@@ -1,0 +1,90 @@
+"""RDDPG-HER on panda-gym: DDPG + HER trained on adversarial observations (a baseline).
+
+    python recipes/rddpg_her.py                     # Reach, 10 epochs, wandb offline
+    python recipes/rddpg_her.py env.task=Push collector.epochs=200
+
+Pattanaik et al. (2018)'s robust DDPG with the paper's budget: after each episode, L learning
+steps; each samples a HER-relabelled batch, replaces the observation of a share
+``rddpg.adv_prob`` of it by the critic attack's ``s~`` (argmin of ``Q(s, pi(s~||g), g)`` over
+the ``attack`` section's L1 budget, ``rddpg.attack_steps`` steps), then takes one DDPG step
+(critic and actor, TorchRL's ``DDPGLoss``) and a soft update of the target actor and critic.
+Explores like TD3-HER (Gaussian + uniform action noise). Evaluated like every method, clean
+and under the mixed attack.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import torch
+from torchrl.objectives import DDPGLoss, SoftUpdate
+
+from rgcrl_trl.attacks import make_attack
+from rgcrl_trl.config import ConfigError, load_config, validate
+from rgcrl_trl.objectives.rddpg import AdversarialObservations
+from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
+                                make_trainer, register_standard_hooks, setup_run, trainable)
+from rgcrl_trl.training import SummedLossStepper
+
+CONFIG = Path(__file__).with_name("config_rddpg_her.yaml")
+
+
+def validate_rddpg(cfg):
+    """:func:`validate` plus the ``rddpg`` section."""
+    validate(cfg)
+    p, steps = cfg.rddpg.adv_prob, cfg.rddpg.attack_steps
+    if not (isinstance(p, (int, float)) and 0 <= p <= 1):
+        raise ConfigError(f"rddpg.adv_prob={p!r} is invalid: must be in [0, 1]")
+    if not (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1):
+        raise ConfigError(f"rddpg.attack_steps={steps!r} is invalid: must be an int >= 1")
+    return cfg
+
+
+def main(overrides=None):
+    # 1. config, seeds, run directory, logger
+    cfg = validate_rddpg(load_config(CONFIG, overrides))
+    run_dir, logger = setup_run(cfg, "rddpg_her")
+
+    # 2. envs, agent: deterministic goal-conditioned actor, critic, normaliser, noisy behaviour
+    env, eval_env = make_envs(cfg)
+    actor, critic, normalizer, behaviour = make_agent(cfg, env)
+
+    # 3. loss: DDPG with target actor and critic (soft-updated, tau = optim.tau)
+    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True, loss_function="l2")
+    loss.make_value_estimator(gamma=cfg.optim.gamma)
+    target_update = SoftUpdate(loss, tau=cfg.optim.tau)
+
+    # 4. adversarial training batches: the critic attack of Pattanaik et al. on the current
+    #    actor and critic, the `attack` section's budget, a share adv_prob of each batch
+    attack = make_attack("critic", actor, critic=critic, seed=cfg.env.seed,
+                         delta_m=cfg.attack.delta_m, delta_a=cfg.attack.delta_a,
+                         steps=cfg.rddpg.attack_steps, eta=cfg.attack.eta,
+                         step_rule=cfg.attack.step_rule, step_size=cfg.attack.step_size)
+    adversarial = AdversarialObservations(attack, cfg.rddpg.adv_prob, seed=cfg.env.seed)
+
+    # 5. collector (one episode per batch), HER buffer of whole episodes
+    collector = make_collector(cfg, env, behaviour)
+    buffer = make_buffer(cfg, env)
+
+    # 6. optimiser: one Adam, a learning rate per network; critic and actor every step
+    optimizer = torch.optim.Adam([
+        {"params": trainable(loss.actor_network_params), "lr": cfg.optim.lr_actor},
+        {"params": trainable(loss.value_network_params), "lr": cfg.optim.lr_critic},
+    ])
+    stepper = SummedLossStepper(optimizer)
+
+    # 7. trainer and hooks (the attack runs on every sampled, relabelled batch)
+    trainer = make_trainer(cfg, collector, loss, stepper, logger)
+    evaluation = register_standard_hooks(
+        trainer, cfg, eval_env=eval_env, actor=actor, normalizer=normalizer, buffer=buffer,
+        target_update=target_update, run_dir=run_dir, logger=logger,
+        modules={"loss": loss, "stepper": stepper, "adversarial": adversarial},
+        optim_batch_ops=[adversarial])
+
+    # 8. train
+    trainer.train()
+    return evaluation
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

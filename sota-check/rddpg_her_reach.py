@@ -1,0 +1,17 @@
+"""Learning check: RDDPG-HER on Reach, default budget (10 epochs), several seeds.
+
+    python sota-check/rddpg_her_reach.py [--seeds 0,1,2] [extra overrides ...]
+
+Runs the recipe once per seed and appends one line per seed, plus a verdict, to
+sota-check/report.md. Passes when every seed's final clean success rate is >= 0.95
+(paper, Table II: RDDPG-HER reaches 100% on Reach). The attacked metrics are in each run's
+summary.json (``final``: eval_attacked/success_rate, eval_attacked/robustness).
+"""
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import run_check  # noqa: E402
+
+if __name__ == "__main__":
+    run_check("rddpg_her", task="Reach", threshold=0.95)
