@@ -28,8 +28,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 import torch
-from tensordict import TensorDictBase
-from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase
+from tensordict import TensorDict, TensorDictBase
+from torchrl.trainers import (DefaultOptimizationStepper, OptimizationStepper, ReplayBufferTrainer,
+                              Trainer, TrainerHookBase)
 
 from rgcrl_trl.evaluate import evaluate_policy
 
@@ -328,10 +329,6 @@ class LossSideAttack(TrainerHookBase):
     def register(self, trainer: Trainer, name: str = "loss_side_attack"):
         trainer.register_op("process_optim_batch", self)
         trainer.register_module(name, self)
-
-
-from tensordict import TensorDict  # noqa: E402
-from torchrl.trainers import DefaultOptimizationStepper, OptimizationStepper  # noqa: E402
 
 
 class SummedLossStepper(OptimizationStepper):
