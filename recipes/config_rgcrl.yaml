@@ -4,7 +4,9 @@
 #   python recipes/rgcrl.py env.task=Push attack.delta_a=0.05
 _base_: config_td3_her.yaml
 rgcac:
-  beta: 0.1                # Table I, upper bound of E[f] (Eq. 12)
+  beta: 0.015              # upper bound of E[f] (Eq. 12). Table I says 0.1, but at the calibrated budget
+                           # TD3-HER's f is already 0.100, so 0.1 never binds and lambda decays to 0
+                           # (docs/RESULTS.md); 0.015 binds (deviation, measured beside 0.1 and 0.01)
   lr_lambda: 1.0e-3        # Table I, dual variable's learning rate l_lambda (Eq. 26)
   lambda_init: 1.0         # paper: not given (SAC's alpha_init)
   lambda_min: 1.0e-4       # clamp of lambda (log-parameterised, like SAC's alpha)
