@@ -1,0 +1,295 @@
+"""The sweep: commands, skipping finished work, pooled Table II statistics, report, Ray path."""
+import csv
+import json
+import math
+import sys
+import types
+from pathlib import Path
+
+import pytest
+
+from rgcrl_trl import sweep
+from rgcrl_trl.sweep import EvalSettings, Run
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["collector.epochs=2", "collector.episodes_per_epoch=2", "collector.learning_steps=3",
+        "eval.final_episodes=2", "eval.episodes=1", "replay.batch_size=32",
+        "logger.backend=none", "eval.attacked=false"]  # tests/test_recipes.py's tiny budget
+
+
+def fake_eval(run: Run, settings: EvalSettings, successes, robustness, budget=None):
+    """Write an eval JSON as ``rgcrl_trl.evaluate`` does (scale 1: the given lists)."""
+    budget = budget or {}
+    attacked = []
+    for scale in settings.budget_scales:
+        s, r = (successes, robustness) if scale == 1.0 else budget.get(scale, ([1.0], [0.0]))
+        attacked.append({"scale": scale, "episodes": len(s), "delta_m": 0.002 * scale,
+                         "delta_a": 0.002 * scale, "successes": s, "robustness_per_episode": r})
+    result = {"attack": settings.attack, "episodes": settings.episodes,
+              "budget_episodes": settings.budget_episodes or settings.episodes,
+              "seed": settings.seed(run), "attack_config": {"delta_m": 0.002, "delta_a": 0.002},
+              "clean": {"episodes": len(successes), "successes": [1.0] * len(successes)},
+              "attacked": attacked}
+    run.dir.mkdir(parents=True, exist_ok=True)
+    run.eval_json(settings.attack).write_text(json.dumps(result))
+
+
+def fake_training(run: Run, curve=((1, 0.5), (2, 1.0))):
+    run.dir.mkdir(parents=True, exist_ok=True)
+    run.checkpoint.write_bytes(b"")
+    run.summary.write_text(json.dumps({"config": {"attack": {}}, "curve": [
+        {"epoch": e, "eval/success_rate": v} for e, v in curve]}))
+
+
+class FakeRunner:
+    """Stands for the subprocesses: training writes the run's files, evaluation its JSON."""
+
+    def __init__(self, settings):
+        self.settings, self.calls = settings, []
+
+    def __call__(self, cmd, log, after=0):
+        if after != 0:
+            return after
+        self.calls.append(cmd)
+        if "rgcrl_trl.evaluate" in cmd:
+            run = next(r for r in self.runs if str(r.checkpoint.resolve()) in cmd)
+            fake_eval(run, self.settings, [1.0, 0.0], [0.1, 0.2])
+        else:
+            name = next(a.split("=", 1)[1] for a in cmd if a.startswith("logger.exp_name="))
+            fake_training(next(r for r in self.runs if r.name == name))
+        return 0
+
+
+def test_train_command_is_the_recipe_with_the_runs_keys():
+    cmd = sweep._train_command("td3_her", "Push", 3, Path("out"), ["collector.epochs=5"])
+    assert cmd[0] == sys.executable and cmd[1] == str(ROOT / "recipes" / "td3_her.py")
+    assert {"env.task=Push", "env.seed=3", "logger.exp_name=td3_her_Push_s3", "threads=1",
+            f"logger.out_dir={Path('out').resolve()}", "logger.progress_bar=false"} <= set(cmd)
+    assert cmd[-1] == "collector.epochs=5"  # overrides come last
+    with pytest.raises(ValueError, match="unknown method 'ppo'; valid methods are .*'rgcrl'"):
+        sweep._train_command("ppo", "Reach", 0, "out")
+
+
+def test_overrides_are_checked():
+    assert sweep.check_overrides(["collector.epochs=3"]) == ["collector.epochs=3"]
+    with pytest.raises(ValueError, match="'env.seed=4' sets 'env.seed'"):
+        sweep.check_overrides(["env.seed=4"])
+    with pytest.raises(ValueError, match="not of the form key=value"):
+        sweep.check_overrides(["epochs"])
+
+
+def test_pooled_std_is_over_seeds_times_episodes(tmp_path):
+    """Seed 0 has 4 episodes, seed 1 has 2: the pool has 6 values, each weighs the same
+    (not the mean of the two per-seed stds, nor the std of the two seed means)."""
+    settings = EvalSettings(budget_scales=(1.0,))
+    runs = [Run("td3_her", "Reach", s, tmp_path) for s in (0, 1)]
+    fake_eval(runs[0], settings, [1.0, 1.0, 0.0, 1.0], [0.1, 0.2, 0.3, 0.5])
+    fake_eval(runs[1], settings, [1.0, 0.0], [0.25, 0.35])
+    (row,) = sweep.table2_rows(sweep.collect(runs))
+    assert row["seeds"] == 2 and row["episodes"] == 6
+    assert row["success"] == pytest.approx(4 / 6)
+    assert row["success_std"] == pytest.approx(math.sqrt(4 / 6 * 2 / 6))  # 0.4714
+    # robustness: mean 0.283333, squared deviations sum to 0.0933333 over 6 values
+    assert row["robustness"] == pytest.approx(1.7 / 6)
+    assert row["robustness_std"] == pytest.approx(math.sqrt(0.28 / 3 / 6))  # 0.1247
+    assert row["paper_success"] == 0.995 and row["paper_robustness_std"] == 0.058
+    # the paper's success stds are exactly the pooled Bernoulli std sqrt(p (1 - p))
+    for (_, _), paper in sweep.PAPER_TABLE2.items():
+        p, std = paper["success"]
+        assert std == pytest.approx(math.sqrt(p * (1 - p)), abs=1.5e-3)
+
+
+def test_rerun_skips_finished_runs(tmp_path, monkeypatch):
+    settings = EvalSettings(episodes=2, budget_scales=(0.0, 1.0))
+    runs = [Run(m, "Reach", s, tmp_path) for m in ("td3_her", "rgcrl") for s in (0, 1)]
+    fake_training(runs[0])  # finished earlier, not evaluated
+    fake_training(runs[1])
+    fake_eval(runs[1], settings, [1.0], [0.1])  # finished and evaluated
+    runner = FakeRunner(settings)
+    runner.runs = runs
+    jobs, notes = sweep.plan(runs, settings)
+    assert notes == ["td3_her_Reach_s1: finished and evaluated, skipped"]
+    assert [[step for step, _, _ in j.steps] for j in jobs] == [["eval"], ["train", "eval"],
+                                                                ["train", "eval"]]
+    status = sweep.execute_local(jobs, settings, runner=runner)
+    assert len(runner.calls) == 5 and set(status.values()) == {0}
+    runner.calls.clear()
+    jobs, _ = sweep.plan(runs, settings)
+    assert jobs == [] and sweep.execute_local(jobs, settings, runner=runner) == {}
+    assert runner.calls == []
+    # other evaluation settings: evaluated again, not trained again
+    jobs, _ = sweep.plan(runs, EvalSettings(episodes=3, budget_scales=(0.0, 1.0)))
+    assert [[step for step, _, _ in j.steps] for j in jobs] == [["eval"]] * 4
+
+
+def test_failed_training_skips_its_evaluation(tmp_path):
+    settings = EvalSettings(episodes=1, budget_scales=(1.0,))
+    run = Run("td3_her", "Reach", 0, tmp_path)
+    calls = []
+    jobs, _ = sweep.plan([run], settings)
+    status = sweep.execute_local(jobs, settings, runner=lambda cmd, log: calls.append(cmd) or 3)
+    assert status == {"td3_her_Reach_s0.train": 3, "td3_her_Reach_s0.eval": -1}
+    assert len(calls) == 1
+
+
+def test_eval_command_falls_back_to_the_recipe_budget_for_old_checkpoints(tmp_path):
+    settings = EvalSettings(episodes=5, budget_scales=(0.0, 1.0, 2.0), budget_episodes=2)
+    run = Run("sac_her", "Reach", 2, tmp_path)
+    fake_training(run)
+    cmd = sweep._eval_command(run, settings)
+    assert cmd[1:3] == ["-m", "rgcrl_trl.evaluate"]
+    assert cmd[cmd.index("--seed") + 1] == str(sweep.DEFAULT_EVAL_SEED + 2)
+    assert cmd[cmd.index("--budget-scales") + 1] == "0,1,2"
+    assert "--attack-config" not in cmd
+    run.summary.write_text(json.dumps({"config": {"env": {}}}))  # saved before `attack`
+    cmd = sweep._eval_command(run, settings)
+    assert cmd[cmd.index("--attack-config") + 1].endswith("recipes/config_sac_her.yaml")
+
+
+def test_report_markdown_csv_and_figures(tmp_path):
+    settings = EvalSettings(budget_scales=(0.0, 1.0, 2.0))
+    runs = []
+    for method, succ, rob in (("td3_her", [1.0, 0.0], [0.1, 0.3]),
+                              ("rgcrl", [1.0, 1.0], [0.01, 0.03])):
+        for seed in (0, 1):
+            run = Run(method, "Reach", seed, tmp_path / "runs")
+            fake_training(run, curve=((1, 0.2 + 0.2 * seed), (2, 0.9)))
+            fake_eval(run, settings, succ, rob, budget={0.0: ([1.0], [0.0]),
+                                                        2.0: ([0.0], [0.6])})
+            runs.append(run)
+    paths = sweep.write_report(runs, tmp_path / "report")
+    md = paths["table2.md"].read_text()
+    assert "| Task | Metric | TD3-HER | RGCRL |" in md
+    assert "| Reach | Success Rate | 0.500 ± 0.500 (0.995 ± 0.071) | 1.000 ± 0.000 (1.000 ± " \
+           "0.000) |" in md
+    assert "|  | Robustness | 0.200 ± 0.100 (0.095 ± 0.058) | 0.020 ± 0.010 (0.003 ± 0.002) |" \
+           in md
+    assert "| Reach | TD3-HER | 2 (0 1) | 4 | 1.000 ± 0.000 |" in md
+    rows = list(csv.DictReader(paths["table2.csv"].open()))
+    assert [(r["method"], r["seeds"], r["episodes"]) for r in rows] == [
+        ("td3_her", "2", "4"), ("rgcrl", "2", "4")]
+    assert float(rows[0]["robustness_std"]) == pytest.approx(0.1)
+    assert float(rows[1]["paper_robustness"]) == 0.003
+    budget = list(csv.DictReader(paths["budget.csv"].open()))
+    assert [(r["method"], float(r["scale"])) for r in budget] == [
+        (m, s) for m in ("td3_her", "rgcrl") for s in (0.0, 1.0, 2.0)]
+    assert [float(r["robustness"]) for r in budget] == pytest.approx([0, 0.2, 0.6, 0, 0.02, 0.6])
+    assert [float(r["success"]) for r in budget] == pytest.approx([1, 0.5, 0, 1, 1, 0])
+    for name in ("fig3_training_curves.png", "fig5_success.png", "fig6_robustness.png",
+                 "budget_sweep.png"):
+        data = paths[name].read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
+
+
+def test_ray_path_submits_every_step_as_a_one_cpu_task(tmp_path, monkeypatch):
+    """A fake ``ray`` module records the calls; the eval task gets the train task's ref."""
+    log = []
+
+    class Ref:
+        def __init__(self, value):
+            self.value = value
+
+    class Remote:
+        def __init__(self, fn, opts):
+            self.fn, self.opts = fn, opts
+
+        def remote(self, *args):
+            ref = Ref(self.fn(*[a.value if isinstance(a, Ref) else a for a in args]))
+            log.append(("remote", self.opts, args, ref))
+            return ref
+
+    fake = types.ModuleType("ray")
+    fake.init = lambda **kw: log.append(("init", kw))
+    fake.remote = lambda **opts: (lambda fn: Remote(fn, opts))
+    fake.get = lambda refs: [r.value for r in refs]
+    fake.shutdown = lambda: log.append(("shutdown",))
+    monkeypatch.setitem(sys.modules, "ray", fake)
+
+    settings = EvalSettings(episodes=2, budget_scales=(1.0,))
+    runs = [Run("td3_her", "Reach", s, tmp_path) for s in (0, 1)]
+    fake_training(runs[1])
+    runner = FakeRunner(settings)
+    runner.runs = runs
+    monkeypatch.setattr(sweep, "run_command", runner)
+    jobs, _ = sweep.plan(runs, settings)
+    status = sweep.execute_ray(jobs, settings, "ray://head:10001")
+    assert log[0] == ("init", {"address": "ray://head:10001"})
+    remotes = [entry for entry in log if entry[0] == "remote"]
+    assert len(remotes) == 3 and all(opts == {"num_cpus": 1} for _, opts, _, _ in remotes)
+    (_, _, train_args, train_ref), (_, _, eval_args, _), (_, _, eval1_args, _) = remotes
+    assert "env.seed=0" in train_args[0] and train_args[2] == 0
+    assert "rgcrl_trl.evaluate" in eval_args[0] and eval_args[2] is train_ref  # after train
+    assert "rgcrl_trl.evaluate" in eval1_args[0] and eval1_args[2] == 0
+    assert status == {"td3_her_Reach_s0.train": 0, "td3_her_Reach_s0.eval": 0,
+                      "td3_her_Reach_s1.eval": 0}
+    assert runs[0].eval_json("mixed").is_file() and log[-1] == ("shutdown",)
+    log.clear()
+    sweep.execute_ray([], settings, "local", workers=2)
+    assert log == [("init", {"num_cpus": 2}), ("shutdown",)]
+
+
+def test_ray_missing_is_a_clear_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(ImportError, match=r"pip install -e '\.\[ray\]'"):
+        sweep.execute_ray([], EvalSettings(), "local")
+
+
+def test_cli_rejects_bad_arguments(capsys):
+    for args, msg in ((["--methods", "td3_her,ppo"], "unknown method 'ppo'"),
+                      (["--tasks", "Fly"], "unknown task 'Fly'"),
+                      (["--seeds", "0,x"], "seed 'x' is not an integer"),
+                      (["--budget-scales", "-1"], "budget scale '-1' must be"),
+                      (["--workers", "0"], "--workers must be a positive integer"),
+                      (["env.task=Push"], "sets 'env.task'")):
+        with pytest.raises(SystemExit):
+            sweep.main(args)
+        assert msg in capsys.readouterr().err
+
+
+def test_run_command_logs_and_stops_after_a_failed_step(tmp_path):
+    log = tmp_path / "logs" / "x.log"
+    assert sweep.run_command([sys.executable, "-c", "print('hello'); raise SystemExit(3)"],
+                             str(log)) == 3
+    assert "hello" in log.read_text() and log.read_text().startswith("$ ")
+    assert sweep.run_command([sys.executable, "-c", "print('never')"], str(log), after=3) == 3
+    assert "never" not in log.read_text()
+
+
+def test_tiny_real_sweep_trains_evaluates_reports_and_skips_on_rerun(tmp_path, monkeypatch):
+    """One real tiny recipe run and its real evaluation, through the CLI and the commands the
+    sweep builds (run in this process); the rerun runs no command at all."""
+    import importlib.util
+
+    from rgcrl_trl import evaluate
+
+    def run_in_process(cmd, log, after=0):
+        if "rgcrl_trl.evaluate" in cmd:
+            evaluate.main(cmd[3:])
+        else:
+            spec = importlib.util.spec_from_file_location("recipe", cmd[1])
+            recipe = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(recipe)
+            recipe.main(cmd[2:])
+        return 0
+
+    monkeypatch.setattr(sweep, "run_command", run_in_process)
+    args = ["--methods", "td3_her", "--tasks", "Reach", "--seeds", "0", "--out",
+            str(tmp_path / "runs"), "--episodes", "2", "--budget-scales", "0,1",
+            "--budget-episodes", "1", "--report-dir", str(tmp_path / "report"), *TINY]
+    assert sweep.main(args) == 0
+    run = Run("td3_her", "Reach", 0, tmp_path / "runs")
+    summary = json.loads(run.summary.read_text())
+    assert summary["env_steps"] == 2 * 2 * 50 and summary["config"]["env"]["seed"] == 0
+    result = json.loads(run.eval_json("mixed").read_text())
+    assert [r["scale"] for r in result["attacked"]] == [0.0, 1.0]
+    assert result["attacked"][0]["robustness"] == 0.0
+    assert result["attack_source"] == "checkpoint"
+    assert result["seed"] == sweep.DEFAULT_EVAL_SEED
+    rows = list(csv.DictReader((tmp_path / "report" / "table2.csv").open()))
+    assert len(rows) == 1 and rows[0]["episodes"] == "2" and rows[0]["seeds"] == "1"
+    assert (tmp_path / "report" / "fig3_training_curves.png").is_file()
+
+    calls = []
+    monkeypatch.setattr(sweep, "run_command", lambda *a: calls.append(a) or 0)
+    assert sweep.main(args) == 0
+    assert calls == []
