@@ -23,6 +23,7 @@ optim:
   policy_noise: 0.2        # Table I, c: target policy smoothing (Eq. 15-16)
   noise_clip: 0.5          # clip of the smoothing noise (TD3's default; paper: not given)
   policy_delay: 2          # actor (and its target) updated every 2 critic steps (TD3; paper: not given)
+  on_nonfinite: raise      # a NaN/inf loss or gradient: "raise" (error naming it and the step) | "skip" (drop that step, count it)
 eval:
   episodes: 10             # clean test episodes after every evaluated epoch
   final_episodes: 100      # test episodes of the final evaluation (paper: 100 per model)
@@ -47,4 +48,8 @@ logger:
   exp_name: null           # default: <method>_<task>_s<seed>
   out_dir: runs            # checkpoint.pt and summary.json go to <out_dir>/<exp_name>/
   progress_bar: true
+checkpoint:
+  every_epochs: 1          # write <out_dir>/<exp_name>/state.pt (everything needed to resume) every this many epochs
+  keep_state: false        # keep state.pt (replay buffer included) after the run completes
+resume: false              # continue the killed / stopped run in <out_dir>/<exp_name> from its state.pt
 threads: 1                 # torch.set_num_threads (2 threads oversubscribed a shared 2-core machine: 3.5 vs ~65 env steps/s, docs/RESULTS.md)

@@ -21,7 +21,7 @@ from rgcrl_trl.config import load_config, validate_rgcrl
 from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
 from rgcrl_trl.training import LossSideAttack
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
-                                make_mixed_attack, make_trainer, register_standard_hooks,
+                                make_mixed_attack, make_trainer, register_standard_hooks, train,
                                 setup_run, trainable)
 
 CONFIG = Path(__file__).with_name("config_rgcrl.yaml")
@@ -70,9 +70,9 @@ def main(overrides=None):
         optim_batch_ops=[LossSideAttack(attack, every=cfg.optim.policy_delay)])
 
     # 8. train
-    trainer.train()
+    train(trainer)  # stops cleanly on SIGINT / SIGTERM (state.pt, resume=true)
     return evaluation
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(0 if main(sys.argv[1:]).final_artifacts.completed else 3)

@@ -19,7 +19,7 @@ from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from rgcrl_trl.config import load_config, validate
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
-                                make_trainer, register_standard_hooks, setup_run, trainable)
+                                make_trainer, register_standard_hooks, setup_run, train, trainable)
 
 CONFIG = Path(__file__).with_name("config_td3_her.yaml")
 
@@ -59,9 +59,9 @@ def main(overrides=None):
         modules={"loss": loss, "stepper": stepper})
 
     # 7. train
-    trainer.train()
+    train(trainer)  # stops cleanly on SIGINT / SIGTERM (state.pt, resume=true)
     return evaluation
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(0 if main(sys.argv[1:]).final_artifacts.completed else 3)

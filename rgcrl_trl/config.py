@@ -7,6 +7,7 @@ override of a key that the YAML does not define fails with the list of valid key
 """
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -49,7 +50,26 @@ def load_config(path: str | Path, overrides: Sequence[str] | None = None) -> Dic
     except (ConfigAttributeError, ConfigKeyError) as err:
         key = getattr(err, "full_key", None) or str(err).splitlines()[0]
         raise ConfigError(f"unknown config key {key!r}; valid keys: {_leaf_keys(base)}") from None
+    for item in overrides:
+        _check_type(item.split("=", 1)[0].lstrip("+"), base, cfg)
     return cfg
+
+
+def _check_type(key: str, base: DictConfig, cfg: DictConfig) -> None:
+    """An override keeps the default's kind: a finite number, an int, a bool, or a string."""
+    default, value = OmegaConf.select(base, key), OmegaConf.select(cfg, key)
+    if default is None or isinstance(default, DictConfig):
+        return
+    if isinstance(default, bool):
+        _check(isinstance(value, bool), key, value, "must be true or false")
+    elif isinstance(default, int):
+        _check(isinstance(value, int) and not isinstance(value, bool), key, value,
+               f"must be an integer (default {default})")
+    elif isinstance(default, float):
+        _check(isinstance(value, (int, float)) and not isinstance(value, bool)
+               and math.isfinite(value), key, value, f"must be a finite number (default {default})")
+    elif isinstance(default, str):
+        _check(isinstance(value, str), key, value, f"must be a string (default {default!r})")
 
 
 def _check(cond: bool, field: str, value, allowed: str) -> None:
@@ -98,6 +118,14 @@ def validate(cfg: DictConfig) -> DictConfig:
            cfg.replay.batch_size,
            f"must not exceed replay.buffer_transitions={cfg.replay.buffer_transitions}")
     validate_attack(cfg.attack, "attack")
+    _check(cfg.optim.on_nonfinite in ("raise", "skip"), "optim.on_nonfinite",
+           cfg.optim.on_nonfinite, "must be 'raise' or 'skip'")
+    v = cfg.checkpoint.every_epochs
+    _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, "checkpoint.every_epochs",
+           v, pos_int)
+    for field in ("resume", "checkpoint.keep_state", "eval.attacked", "logger.progress_bar"):
+        v = OmegaConf.select(cfg, field)
+        _check(isinstance(v, bool), field, v, "must be true or false")
     _check(isinstance(cfg.threads, int) and cfg.threads > 0, "threads", cfg.threads, pos_int)
     return cfg
 

@@ -137,13 +137,28 @@ class _PandaFixes(gym.Wrapper):
         super().__init__(env)
         self.terminate_on_success = terminate_on_success
         self._seeds = np.random.default_rng()
+        self._last_seed: int | None = None   # the seed of the latest reset (for resuming)
+        self._replay_seed: int | None = None
 
     def reset(self, *, seed=None, options=None):
         if seed is not None:
             self._seeds = np.random.default_rng(seed)
+        elif self._replay_seed is not None:  # first reset after set_rng_state: redo the last one
+            seed, self._replay_seed = self._replay_seed, None
         else:
             seed = int(self._seeds.integers(2**31 - 1))
+        self._last_seed = int(seed)
         return self.env.reset(seed=seed, options=options)
+
+    def get_rng_state(self) -> dict:
+        return {"seeds": self._seeds.bit_generator.state, "last_seed": self._last_seed}
+
+    def set_rng_state(self, state: dict) -> None:
+        """Restore :meth:`get_rng_state`; the next reset repeats the saved latest reset (the
+        episode the env was at when the state was taken), and later ones continue the sequence."""
+        self._seeds = np.random.default_rng()
+        self._seeds.bit_generator.state = state["seeds"]
+        self._replay_seed = state["last_seed"]
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
@@ -213,6 +228,29 @@ def make_env(
     if seed is not None:
         env.set_seed(int(seed))
     return env
+
+
+def _panda_fixes(env) -> _PandaFixes:
+    base = env
+    while hasattr(base, "base_env"):  # TransformedEnv
+        base = base.base_env
+    inner = base._env
+    while not isinstance(inner, _PandaFixes):
+        if not hasattr(inner, "env"):
+            raise TypeError(f"{type(env).__name__} was not built by rgcrl_trl.envs.make_env")
+        inner = inner.env
+    return inner
+
+
+def env_rng_state(env) -> dict:
+    """The goal/object sampler's seed sequence of an env from :func:`make_env` (checkpoints)."""
+    return _panda_fixes(env).get_rng_state()
+
+
+def set_env_rng_state(env, state: dict) -> None:
+    """Restore :func:`env_rng_state`; reset the env afterwards (the next reset repeats the
+    episode start the env was at when the state was taken)."""
+    _panda_fixes(env).set_rng_state(state)
 
 
 def panda_task(env) -> Any:

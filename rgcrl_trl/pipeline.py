@@ -12,22 +12,42 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.trainers import TargetNetUpdaterHook, Trainer
 
+from rgcrl_trl.checkpointing import CHECKPOINT_FILE, STATE_FILE, RunState, saved_wandb_id
+from rgcrl_trl.config import ConfigError
 from rgcrl_trl.envs import goal_reward_fn, make_env
 from rgcrl_trl.evaluate import evaluate_policy
 from rgcrl_trl.her import make_her_replay_buffer
 from rgcrl_trl.training import (EpisodeReplay, EpochEvaluation, FinalArtifacts, NormalizerHook,
                                 TrainLog, cfg_to_dict, make_logger)
+from rgcrl_trl.safety import NonFiniteGuard, find_optimizers
 
 EVAL_SEED_OFFSET = 10_000
 
 
 def setup_run(cfg, method: str):
-    """Threads, global seed, ``(run_dir, logger)`` for ``<out_dir>/<exp_name>``."""
+    """Threads, global seed, ``(run_dir, logger)`` for ``<out_dir>/<exp_name>``.
+
+    Refuses, before any work, to resume a run without ``state.pt`` and to start a fresh run
+    over a directory that already holds one (``state.pt`` or ``checkpoint.pt``), so nothing
+    saved is overwritten."""
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.env.seed)
     exp_name = cfg.logger.exp_name or f"{method}_{cfg.env.task}_s{cfg.env.seed}"
     run_dir = Path(cfg.logger.out_dir) / exp_name
-    return run_dir, make_logger(cfg, run_dir, exp_name)
+    state, final = run_dir / STATE_FILE, run_dir / CHECKPOINT_FILE
+    if cfg.resume:
+        if not state.is_file():
+            done = " (the run completed: its checkpoint.pt is there)" if final.is_file() else ""
+            raise ConfigError(f"resume=true but there is no checkpoint to resume from: "
+                              f"{str(state)!r} does not exist{done}")
+        wandb_id = saved_wandb_id(run_dir)
+    else:
+        if state.is_file() or final.is_file():
+            raise ConfigError(f"{str(run_dir)!r} already holds a run ({state.name if state.is_file() else final.name}); "
+                              "pass resume=true to continue it, or choose another "
+                              "logger.exp_name / logger.out_dir")
+        wandb_id = None
+    return run_dir, make_logger(cfg, run_dir, exp_name, wandb_id=wandb_id)
 
 
 def make_envs(cfg):
@@ -85,13 +105,25 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
     """Normaliser, HER replay, (recipe-specific ``optim_batch_ops`` on each sampled batch, e.g.
     the loss-side attack), target update after every learning step (Eq. 18), train/eval
     logging, evaluation (clean, and with ``eval.attacked`` under the mixed attack of the
-    ``attack`` section), and the final checkpoint + summary. Returns the :class:`EpochEvaluation`."""
+    ``attack`` section), non-finite checks (``optim.on_nonfinite``), ``state.pt`` every
+    ``checkpoint.every_epochs`` epochs and on SIGINT/SIGTERM, and the final checkpoint +
+    summary. With ``resume=true`` the run's ``state.pt`` is loaded here, after every module is
+    registered. Returns the :class:`EpochEvaluation`."""
     T = cfg.env.episode_steps
     extra_eval = attacked_eval(cfg, eval_env, cfg.attack) if cfg.eval.attacked else None
+    NonFiniteGuard(trainer.loss_module, find_optimizers(modules["stepper"]),
+                   mode=cfg.optim.on_nonfinite).register(trainer)  # first: sees raw batches
     NormalizerHook(normalizer).register(trainer)
     EpisodeReplay(buffer).register(trainer)
-    for op in optim_batch_ops:
+    generators = {}
+    for i, op in enumerate(optim_batch_ops):
         trainer.register_op("process_optim_batch", op)
+        if hasattr(op, "state_dict"):
+            trainer.register_module(f"optim_batch_op{i}", op)
+        for j, holder in enumerate((op, getattr(op, "attack", None))):  # the hook's, its attack's
+            generator = getattr(holder, "generator", None)
+            if isinstance(generator, torch.Generator):
+                generators[f"optim_batch_op{i}.{j}"] = generator
     trainer.register_op("post_optim", TargetNetUpdaterHook(target_update))
     train_log = TrainLog()
     train_log.register(trainer)
@@ -101,6 +133,11 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
                                  progress_path=run_dir / "progress.json",
                                  train_metrics=lambda: dict(train_log.last))
     evaluation.register(trainer)
+    run_state = RunState(run_dir, cfg_to_dict(cfg),
+                         every_episodes=cfg.checkpoint.every_epochs * cfg.collector.episodes_per_epoch,
+                         envs={"train": trainer.collector.env, "eval": eval_env},
+                         generators=generators, logger=logger)
+    run_state.register(trainer)  # after the evaluation: a saved epoch includes its evaluation
 
     def final_eval():
         out = evaluate_policy(eval_env, actor, cfg.eval.final_episodes, T)
@@ -108,14 +145,31 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
             out.update({f"{prefix}/{k}": v for k, v in fn(actor, cfg.eval.final_episodes).items()})
         return out
 
-    FinalArtifacts(
+    final = FinalArtifacts(
         run_dir, cfg_to_dict(cfg), modules={"actor": actor, "normalizer": normalizer, **modules},
         evaluation=evaluation, final_eval=final_eval,
         counters=lambda: {"collected_frames": trainer.collected_frames,
                           "optim_steps": trainer._optim_count},
-        logger=logger,
-    ).register(trainer)
+        logger=logger, total_frames=total_frames(cfg), keep_state=cfg.checkpoint.keep_state,
+    )
+    final.register(trainer)
+    evaluation.final_artifacts, evaluation.run_state = final, run_state
+    if "stepper" in modules and "optimization_stepper" not in trainer._modules:
+        trainer.register_module("optimization_stepper", modules["stepper"])
+    if cfg.resume:
+        run_state.restore()
+        print(f"[resume] {run_dir / STATE_FILE}: {trainer.collected_frames} of "
+              f"{total_frames(cfg)} env steps done", flush=True)
     return evaluation
+
+
+def train(trainer) -> bool:
+    """``trainer.train()``, stopping cleanly on SIGINT / SIGTERM: the current episode's
+    learning steps finish, ``state.pt`` is written, and the run can be resumed. Returns
+    whether the run completed."""
+    with trainer.stop_on_signal():
+        trainer.train()
+    return not trainer._stop_training
 
 
 def make_mixed_attack(cfg_attack, policy, *, seed: int | None = None, out_key=None):

@@ -21,7 +21,6 @@ Target networks are updated after every learning step (Algorithm 2, line 18):
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 from pathlib import Path
@@ -32,9 +31,9 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers import (DefaultOptimizationStepper, OptimizationStepper, ReplayBufferTrainer,
                               Trainer, TrainerHookBase)
 
+from rgcrl_trl.checkpointing import (CHECKPOINT_FORMAT, STATE_FILE, atomic_torch_save,  # noqa: F401
+                                     atomic_write_json, load_checkpoint)
 from rgcrl_trl.evaluate import evaluate_policy
-
-CHECKPOINT_FORMAT = 1
 
 
 class NormalizerHook(TrainerHookBase):
@@ -80,6 +79,30 @@ class EpisodeReplay(ReplayBufferTrainer):
         episodes = batch.unsqueeze(0) if batch.ndim == 1 else batch
         self.replay_buffer.extend(episodes.exclude("collector").cpu())
         return batch
+
+    # torchrl's storage state_dict holds the whole preallocated storage (20000 episodes for
+    # 1e6 transitions: 130 MB for 6 Reach episodes), and its load_state_dict into a lazy
+    # storage loses the batch size and dim names: a checkpoint keeps the filled episodes as a
+    # nested dict of tensors, and loading writes them back through the storage.
+    def state_dict(self) -> dict[str, Any]:
+        rb = self.replay_buffer
+        n = len(rb._storage)
+        episodes = rb._storage._storage[:n] if n else None
+        return {"len": n, "episodes": episodes.to_dict() if n else {},
+                "batch_size": list(episodes.batch_size) if n else [],
+                "names": list(episodes.names) if n else [],
+                "writer": rb._writer.state_dict(), "sampler": rb._sampler.state_dict()}
+
+    def load_state_dict(self, state_dict) -> None:
+        rb = self.replay_buffer
+        rb.empty()
+        n = int(state_dict["len"])
+        if n:
+            episodes = TensorDict(state_dict["episodes"], batch_size=state_dict["batch_size"])
+            episodes.names = state_dict["names"]
+            rb._storage.set(torch.arange(n), episodes)
+        rb._writer.load_state_dict(state_dict["writer"])
+        rb._sampler.load_state_dict(state_dict["sampler"])
 
     def register(self, trainer: Trainer, name: str = "replay_buffer"):
         trainer.register_op("batch_process", self.extend)
@@ -186,60 +209,39 @@ class EpochEvaluation(TrainerHookBase):
         trainer.register_module(name, self)
 
 
-def atomic_torch_save(obj: Any, path: str | Path) -> None:
-    """``torch.save`` to ``path.tmp``, fsync, then rename: a reader never sees a partial file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        torch.save(obj, fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_write_json(obj: Any, path: str | Path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=float))
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: str | Path) -> dict:
-    """Load a checkpoint with ``weights_only=True`` (never executes code from the file)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {str(path)!r}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # pickle.UnpicklingError and friends
-        raise ValueError(
-            f"refusing to load {str(path)!r}: it is not a plain-weights checkpoint ({err})"
-        ) from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{str(path)!r} is not an rgcrl-trl checkpoint (format {CHECKPOINT_FORMAT})")
-    return ckpt
-
-
 class FinalArtifacts(TrainerHookBase):
     """At shutdown: ``checkpoint.pt`` (state dicts, loadable with ``weights_only=True``) and
     ``summary.json`` (config, final and per-epoch metrics, timings) in ``run_dir``.
 
     ``modules`` maps names to objects with ``state_dict()`` (networks, loss, optimisers).
     ``final_eval`` is called once after training for the final metrics.
+
+    Only a run that completed its ``total_frames`` (every collected episode went through its
+    learning steps) writes them; a run stopped by a signal or an error writes nothing here
+    (its ``state.pt``, if any, is the resume point) and ``completed`` stays ``False``. Once
+    the artifacts are written, ``state.pt`` is deleted unless ``keep_state``.
     """
 
     def __init__(self, run_dir: str | Path, config: dict, modules: dict[str, Any],
                  evaluation: EpochEvaluation, final_eval: Callable[[], dict] | None = None,
-                 counters: Callable[[], dict] | None = None, logger=None):
+                 counters: Callable[[], dict] | None = None, logger=None,
+                 total_frames: int | None = None, keep_state: bool = True):
         self.run_dir = Path(run_dir)
         self.logger = logger
         self.config, self.modules, self.evaluation = config, modules, evaluation
         self.final_eval, self.counters = final_eval, counters
+        self.total_frames, self.keep_state = total_frames, keep_state
         self.summary: dict | None = None
+        self.completed = False
 
     def __call__(self) -> None:
+        steps = self.evaluation.episodes_seen * self.evaluation.episode_steps
+        if self.total_frames is not None and steps < self.total_frames:
+            state = self.run_dir / STATE_FILE
+            print(f"[stopped] after {steps} of {self.total_frames} env steps; "
+                  + (f"resume with resume=true from {state}" if state.is_file() else
+                     "no state.pt to resume from"), flush=True)
+            return
         elapsed = self.evaluation.elapsed()  # training time: taken before the final evaluation
         train_rate = self.evaluation.train_steps_per_s()
         t_final = time.perf_counter()
@@ -249,7 +251,6 @@ class FinalArtifacts(TrainerHookBase):
         ckpt = {"format": CHECKPOINT_FORMAT, "config": self.config, "counters": counters,
                 **{name: m.state_dict() for name, m in self.modules.items()}}
         atomic_torch_save(ckpt, self.run_dir / "checkpoint.pt")
-        steps = self.evaluation.episodes_seen * self.evaluation.episode_steps
         self.summary = {
             "config": self.config,
             "final": final,
@@ -263,6 +264,9 @@ class FinalArtifacts(TrainerHookBase):
             "checkpoint": str(self.run_dir / "checkpoint.pt"),
         }
         atomic_write_json(self.summary, self.run_dir / "summary.json")
+        self.completed = True
+        if not self.keep_state:
+            (self.run_dir / STATE_FILE).unlink(missing_ok=True)
         if self.logger is not None:
             for key, value in final.items():
                 if isinstance(value, (int, float)):
@@ -278,8 +282,10 @@ class FinalArtifacts(TrainerHookBase):
         trainer.register_op("shutdown", self)
 
 
-def make_logger(cfg, run_dir: Path, exp_name: str):
-    """torchrl logger from ``cfg.logger``: wandb (offline by default), csv, or none."""
+def make_logger(cfg, run_dir: Path, exp_name: str, wandb_id: str | None = None):
+    """torchrl logger from ``cfg.logger``: wandb (offline by default), csv, or none.
+
+    ``wandb_id`` continues that wandb run (a resumed training logs to the run it started)."""
     backend = cfg.logger.backend
     if backend == "none":
         return None
@@ -288,9 +294,26 @@ def make_logger(cfg, run_dir: Path, exp_name: str):
         return CSVLogger(exp_name=exp_name, log_dir=str(run_dir))
     from torchrl.record.loggers import WandbLogger
     os.environ.setdefault("WANDB_SILENT", "true")
-    return WandbLogger(exp_name=exp_name, offline=cfg.logger.mode == "offline",
-                       save_dir=str(run_dir), project=cfg.logger.project,
-                       config=dict(cfg_to_dict(cfg)), log_env_packages=False)
+    def make(run_id):
+        return WandbLogger(exp_name=exp_name, offline=cfg.logger.mode == "offline",
+                           save_dir=str(run_dir), project=cfg.logger.project,
+                           config=dict(cfg_to_dict(cfg)), log_env_packages=False, id=run_id)
+
+    # a killed run's wandb-core process keeps its run id "in use" for a few seconds after the
+    # kill: a resume started at once waits for it, then falls back to a new run id
+    for attempt in range(WANDB_RESUME_TRIES):
+        try:
+            return make(wandb_id)
+        except Exception as err:  # wandb's ServerResponseError
+            if wandb_id is None or "in use" not in str(err):
+                raise
+            time.sleep(2.0)
+    print(f"[wandb] run id {wandb_id} still in use after {2 * WANDB_RESUME_TRIES} s; "
+          "logging the resumed run to a new wandb run", flush=True)
+    return make(None)
+
+
+WANDB_RESUME_TRIES = 15
 
 
 def cfg_to_dict(cfg) -> dict:

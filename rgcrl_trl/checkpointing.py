@@ -1,0 +1,191 @@
+"""Checkpoint and resume: the files a run leaves in ``<out_dir>/<exp_name>/``.
+
+* ``state.pt`` — everything a killed run needs to continue (:class:`RunState`): the trainer's
+  state (networks, target networks, the loss's ``log_lambda``, the collector, the replay
+  buffer's storage and cursor, the normaliser statistics, the evaluation curve, the counters
+  of every registered hook, the optimisers through the stepper), torch's RNG, the attack
+  generators, the envs' goal-sampler seed sequences and the wandb run id. Written every
+  ``checkpoint.every_epochs`` epochs and when a run is stopped by SIGINT / SIGTERM; a run
+  restarted with ``resume=true`` continues from it, and repeats the uninterrupted run exactly
+  on CPU (tested).
+* ``checkpoint.pt`` — the final state dicts (for evaluation), written once a run completes.
+
+Every file is written to ``<name>.tmp``, fsynced, then renamed over the old one, so a kill
+during a write leaves the previous file intact; every file is read with
+``torch.load(weights_only=True)``, so loading never executes code from it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.trainers import Trainer, TrainerHookBase
+
+CHECKPOINT_FORMAT = 1
+STATE_FILE = "state.pt"
+CHECKPOINT_FILE = "checkpoint.pt"
+# fields a resumed run may change; any other difference from the saved config is refused
+RESUMABLE_OVERRIDES = ("resume", "threads", "logger.progress_bar", "collector.epochs",
+                       "eval.final_episodes", "checkpoint.every_epochs", "checkpoint.keep_state")
+
+
+def atomic_torch_save(obj: Any, path: str | Path) -> None:
+    """``torch.save`` to ``path.tmp``, fsync, then rename: a reader never sees a partial file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            torch.save(obj, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_json(obj: Any, path: str | Path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=float))
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path, kind: str = "checkpoint") -> dict:
+    """Load a ``checkpoint.pt`` (or, ``kind="state"``, a ``state.pt``) with
+    ``weights_only=True``: never executes code from the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{kind} not found: {str(path)!r}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # pickle.UnpicklingError and friends
+        raise ValueError(
+            f"refusing to load {str(path)!r}: it is not a plain-weights {kind} ({err})"
+        ) from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT \
+            or ckpt.get("kind", "checkpoint") != kind:
+        raise ValueError(f"{str(path)!r} is not an rgcrl-trl {kind} (format {CHECKPOINT_FORMAT})")
+    return ckpt
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_differences(saved: dict, current: dict) -> list[str]:
+    """``key: saved -> current`` for every field that differs, except :data:`RESUMABLE_OVERRIDES`."""
+    a, b = _flatten(saved), _flatten(current)
+    return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b))
+            if k not in RESUMABLE_OVERRIDES and a.get(k) != b.get(k)]
+
+
+def saved_wandb_id(run_dir: str | Path) -> str | None:
+    """The wandb run id stored in ``run_dir/state.pt`` (``None`` if there is none)."""
+    path = Path(run_dir) / STATE_FILE
+    if not path.is_file():
+        return None
+    return load_checkpoint(path, kind="state").get("wandb_id")
+
+
+class RunState(TrainerHookBase):
+    """Periodic and on-stop ``state.pt`` of a run, and its restoration (see the module doc).
+
+    Args:
+        run_dir: the run directory.
+        config: the run's config as a dict (stored, and compared on resume).
+        every_episodes: save after every this many collected episodes (one epoch by default).
+        envs: ``{name: env}`` built by :func:`rgcrl_trl.envs.make_env` whose goal-sampler
+            state is saved (the training and the evaluation env).
+        generators: ``{name: torch.Generator}`` saved too (e.g. the loss-side attack's).
+        logger: its wandb run id is saved, so a resumed run logs to the same run.
+    """
+
+    def __init__(self, run_dir: str | Path, config: dict, *, every_episodes: int,
+                 envs: dict | None = None, generators: dict | None = None, logger=None):
+        if not (isinstance(every_episodes, int) and every_episodes >= 1):
+            raise ValueError(f"every_episodes must be an int >= 1, got {every_episodes!r}")
+        self.run_dir, self.config = Path(run_dir), config
+        self.every_episodes = every_episodes
+        self.envs, self.generators = envs or {}, generators or {}
+        self.logger = logger
+        self.trainer: Trainer | None = None
+        self.episodes = 0
+        self.saves: list[dict] = []  # {"env_steps", "seconds"} of each save (fault-injection figures)
+
+    @property
+    def path(self) -> Path:
+        return self.run_dir / STATE_FILE
+
+    def state(self) -> dict:
+        from rgcrl_trl.envs import env_rng_state
+
+        experiment = getattr(self.logger, "experiment", None)
+        return {
+            "format": CHECKPOINT_FORMAT, "kind": "state", "config": self.config,
+            "episodes": self.episodes,
+            "trainer": self.trainer.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "generators": {k: g.get_state() for k, g in self.generators.items()},
+            "envs": {k: env_rng_state(e) for k, e in self.envs.items()},
+            "wandb_id": getattr(experiment, "id", None),
+        }
+
+    def save(self) -> None:
+        t0 = time.perf_counter()
+        atomic_torch_save(self.state(), self.path)
+        self.saves.append({"env_steps": int(self.trainer.collected_frames),
+                           "seconds": time.perf_counter() - t0})
+
+    def __call__(self, batch=None) -> None:
+        """``post_steps_log`` (after the epoch's evaluation): save every ``every_episodes``."""
+        self.episodes += 1
+        if self.episodes % self.every_episodes == 0:
+            self.save()
+
+    def restore(self, state: dict | None = None) -> dict:
+        """Load ``state.pt`` (or ``state``) into the registered trainer, RNGs and envs."""
+        from rgcrl_trl.envs import set_env_rng_state
+
+        state = load_checkpoint(self.path, kind="state") if state is None else state
+        diff = config_differences(state["config"], self.config)
+        if diff:
+            raise ValueError(f"cannot resume {str(self.path)!r} with a different config: "
+                             f"{diff}; only {list(RESUMABLE_OVERRIDES)} may change")
+        self.trainer.load_state_dict(state["trainer"])
+        if self.trainer.collected_frames >= self.trainer.total_frames:
+            raise ValueError(
+                f"{str(self.path)!r} is a completed run ({self.trainer.collected_frames} of "
+                f"{self.trainer.total_frames} env steps); raise collector.epochs to train on")
+        self.episodes = int(state["episodes"])
+        torch.set_rng_state(state["torch_rng"])
+        for name, g in self.generators.items():
+            g.set_state(state["generators"][name])
+        for name, env in self.envs.items():
+            set_env_rng_state(env, state["envs"][name])
+        # the collector's env was reset when the collector was built: reset it again, which
+        # repeats the episode start that the saved run was at
+        self.trainer.collector.reset()
+        return state
+
+    def on_stop(self) -> None:
+        """``shutdown``: a run stopped early by a signal saves its state at that boundary."""
+        if self.trainer is not None and self.trainer._stop_training:
+            self.save()
+
+    def register(self, trainer: Trainer, name: str = "run_state"):
+        self.trainer = trainer
+        trainer.register_op("post_steps_log", self)
+        trainer.register_op("shutdown", self.on_stop)

@@ -1,0 +1,132 @@
+"""Non-finite values never train silently: observations, losses and gradients are checked.
+
+* every collected episode: each floating-point entry (observations, goals, rewards, actions)
+  must be finite, else :class:`NonFiniteError` names the key, the episode and the env step;
+* every loss term (a forward hook on the loss module): ``loss_*`` must be finite;
+* every gradient (a step pre-hook on each optimiser): all gradients must be finite before
+  the optimiser moves the parameters.
+
+``mode="raise"`` (default) raises :class:`NonFiniteError` naming the component (the loss
+term or the optimiser and its parameter) and the learning step. ``mode="skip"`` drops that
+optimiser step instead (its gradients are cleared, so nothing moves) and counts it in
+``skipped``; a non-finite *observation* always raises, because it means a broken env.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.trainers import Trainer, TrainerHookBase
+
+MODES = ("raise", "skip")
+
+
+class NonFiniteError(FloatingPointError):
+    """A NaN or inf reached training; the message names where and when."""
+
+
+class NonFiniteGuard(TrainerHookBase):
+    """Checks a Trainer's collected batches, its loss outputs and its optimisers' gradients.
+
+    Args:
+        loss_module: the Trainer's loss (its ``loss_*`` outputs are checked after each call).
+        optimizers: ``{name: torch.optim.Optimizer}`` whose gradients are checked before
+            each step (names appear in the error message).
+        mode: ``"raise"`` or ``"skip"`` (see the module docstring).
+    """
+
+    def __init__(self, loss_module: torch.nn.Module, optimizers: dict[str, torch.optim.Optimizer],
+                 mode: str = "raise"):
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {list(MODES)}, got {mode!r}")
+        self.mode = mode
+        self.optimizers = optimizers
+        self.trainer: Trainer | None = None
+        self.skipped = 0
+        self._bad_loss: str | None = None  # set by the loss hook, read by the optimiser hooks
+        self._handles = [loss_module.register_forward_hook(self._check_loss)]
+        for name, opt in optimizers.items():
+            self._handles.append(opt.register_step_pre_hook(self._make_grad_check(name)))
+        # parameter names for the messages: the loss module's, else "group<i>.param<j>"
+        module_names = {id(p): n for n, p in loss_module.named_parameters()}
+        self._names = {name: {id(p): module_names.get(id(p), pname)
+                              for pname, p in _named_params(opt)}
+                       for name, opt in optimizers.items()}
+
+    def _where(self) -> str:
+        if self.trainer is None:
+            return ""
+        return (f" at learning step {self.trainer._optim_count} "
+                f"(env step {self.trainer.collected_frames})")
+
+    def check_batch(self, batch: TensorDictBase) -> TensorDictBase:
+        """``batch_process``: every float entry of the collected episode must be finite."""
+        for key, value in batch.items(include_nested=True, leaves_only=True):
+            if isinstance(value, torch.Tensor) and value.is_floating_point():
+                bad = ~torch.isfinite(value)
+                if bad.any():
+                    step = int(bad.reshape(bad.shape[0], -1).any(-1).nonzero()[0]) \
+                        if bad.ndim else 0
+                    frames = self.trainer.collected_frames if self.trainer is not None else 0
+                    raise NonFiniteError(
+                        f"non-finite value in the collected episode: key {key!r} at step {step} "
+                        f"of the episode starting at env step {frames} (the env returned NaN/inf)")
+        return batch
+
+    def _check_loss(self, module, args, output) -> None:
+        self._bad_loss = None
+        if not isinstance(output, TensorDictBase):
+            return
+        for key, value in output.items():
+            if isinstance(key, str) and key.startswith("loss_") and not torch.isfinite(value).all():
+                msg = f"non-finite {key}={value.detach().flatten()[:4].tolist()} from " \
+                      f"{type(module).__name__}{self._where()}"
+                if self.mode == "raise":
+                    raise NonFiniteError(msg)
+                self._bad_loss = msg
+
+    def _make_grad_check(self, opt_name: str):
+        def check(optimizer, args, kwargs) -> None:
+            bad_param = None
+            for group in optimizer.param_groups:
+                for p in group["params"]:
+                    if p.grad is not None and not torch.isfinite(p.grad).all():
+                        bad_param = self._names[opt_name].get(id(p), "?")
+                        break
+                if bad_param:
+                    break
+            if bad_param is None and self._bad_loss is None:
+                return
+            if self.mode == "raise":
+                raise NonFiniteError(f"non-finite gradient of {bad_param} in optimiser "
+                                     f"{opt_name!r}{self._where()}")
+            self.skipped += 1
+            optimizer.zero_grad(set_to_none=True)  # Adam skips parameters without gradients
+        return check
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"skipped": self.skipped}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.skipped = int(state_dict["skipped"])
+
+    def register(self, trainer: Trainer, name: str = "nonfinite_guard"):
+        self.trainer = trainer
+        trainer.register_op("batch_process", self.check_batch)
+        trainer.register_module(name, self)
+
+
+def _named_params(optimizer: torch.optim.Optimizer):
+    """``(name, param)`` for an optimiser's parameters: ``group<i>.param<j>``."""
+    for i, group in enumerate(optimizer.param_groups):
+        for j, p in enumerate(group["params"]):
+            yield f"group{i}.param{j} {tuple(p.shape)}", p
+
+
+def find_optimizers(stepper) -> dict[str, torch.optim.Optimizer]:
+    """The optimisers an optimisation stepper holds, by attribute name."""
+    found = {k: v for k, v in vars(stepper).items() if isinstance(v, torch.optim.Optimizer)}
+    if not found:
+        raise ValueError(f"{type(stepper).__name__} holds no torch.optim.Optimizer attribute")
+    return found

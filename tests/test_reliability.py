@@ -1,0 +1,211 @@
+"""Checkpoint / resume, signals, interrupted writes, non-finite values, bad input."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rgcrl_trl.checkpointing import atomic_torch_save, load_checkpoint
+from rgcrl_trl.config import ConfigError, load_config, validate, validate_rgcrl
+from rgcrl_trl.safety import NonFiniteError, NonFiniteGuard
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).parent))
+from test_recipes import TINY, load_recipe  # noqa: E402
+
+RUN = [*TINY, "collector.epochs=3", "logger.backend=wandb"]  # 6 episodes, state.pt every 2
+
+
+def _start(out, *extra):
+    cmd = [sys.executable, str(ROOT / "recipes" / "td3_her.py"), *RUN, f"logger.out_dir={out}",
+           "logger.exp_name=run", *extra]
+    # not the wandb service of this process (an in-process run started one): each run its own
+    env = {k: v for k, v in os.environ.items() if k != "WANDB_SERVICE"}
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, env=env)
+
+
+def _wait_for_new_state(path, after=0.0, proc=None, timeout=120.0):
+    t0 = time.time()
+    while not (path.is_file() and path.stat().st_mtime_ns > after):
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"run ended before writing {path}:\n{proc.stdout.read()}")
+        assert time.time() - t0 < timeout, f"no {path} after {timeout} s"
+        time.sleep(0.02)
+    return path.stat().st_mtime_ns
+
+
+def test_stop_kill_resume_repeats_the_uninterrupted_run(tmp_path):
+    """SIGTERM -> clean stop with state.pt (exit 3); resume; SIGKILL after the next periodic
+    state.pt; resume again: the run completes its 300 env steps with the same weights, counters
+    and curve as an uninterrupted run, and logs to the same wandb run."""
+    load_recipe("td3_her").main([*RUN, f"logger.out_dir={tmp_path / 'ref'}", "logger.exp_name=run"])
+    ref = load_checkpoint(tmp_path / "ref" / "run" / "checkpoint.pt")
+
+    out = tmp_path / "killed"
+    state = out / "run" / "state.pt"
+    proc = _start(out)
+    _wait_for_new_state(state, proc=proc)
+    proc.send_signal(signal.SIGTERM)
+    log = proc.communicate(timeout=120)[0]
+    assert proc.returncode == 3, log
+    assert "[stopped]" in log and not (out / "run" / "summary.json").exists()
+    mtime = state.stat().st_mtime_ns  # the stop wrote state.pt again, at its last episode
+
+    proc = _start(out, "resume=true")
+    _wait_for_new_state(state, after=mtime, proc=proc)
+    proc.kill()  # SIGKILL: no handler runs
+    proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+
+    proc = _start(out, "resume=true")
+    log = proc.communicate(timeout=300)[0]
+    assert proc.returncode == 0, log
+    assert "[resume]" in log
+    summary = json.loads((out / "run" / "summary.json").read_text())
+    assert summary["env_steps"] == 300 and summary["counters"]["optim_steps"] == 6 * 3
+    got = load_checkpoint(out / "run" / "checkpoint.pt")
+    assert got["counters"] == ref["counters"]
+    for key in ref["loss"]:
+        assert torch.equal(got["loss"][key], ref["loss"][key]), key
+    ref_curve = json.loads((tmp_path / "ref" / "run" / "summary.json").read_text())["curve"]
+    assert [r["train/loss_qvalue"] for r in summary["curve"]] == \
+        [r["train/loss_qvalue"] for r in ref_curve]
+    assert not state.exists()  # checkpoint.keep_state=false: deleted once the run completed
+    runs = {p.name.rsplit("-", 1)[-1] for p in (out / "run" / "wandb").glob("offline-run-*")}
+    assert len(runs) == 1, runs  # three processes, one wandb run id
+
+
+def test_resume_refuses_bad_requests(tmp_path):
+    recipe = load_recipe("td3_her")
+    base = [*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}", "logger.exp_name=run"]
+    with pytest.raises(ConfigError, match="no checkpoint to resume from.*state.pt"):
+        recipe.main([*base, "resume=true"])
+    recipe.main([*base, "checkpoint.keep_state=true"])
+    with pytest.raises(ConfigError, match="already holds a run.*resume=true"):
+        recipe.main(base)  # a fresh run never overwrites a saved one
+    with pytest.raises(ValueError, match=r"different config.*optim\.lr_actor"):
+        recipe.main([*base, "resume=true", "optim.lr_actor=0.5"])
+    with pytest.raises(ValueError, match="completed run"):
+        recipe.main([*base, "resume=true"])
+
+
+def test_interrupted_write_keeps_the_previous_file(tmp_path, monkeypatch):
+    path = tmp_path / "state.pt"
+    atomic_torch_save({"format": 1, "kind": "state", "x": torch.ones(3)}, path)
+    real_save = torch.save
+
+    def dies_halfway(obj, fh, *a, **k):
+        fh.write(b"PK\x03\x04 partial")
+        raise KeyboardInterrupt  # e.g. a signal during the write
+
+    monkeypatch.setattr(torch, "save", dies_halfway)
+    with pytest.raises(KeyboardInterrupt):
+        atomic_torch_save({"format": 1, "kind": "state", "x": torch.zeros(3)}, path)
+    monkeypatch.setattr(torch, "save", real_save)
+    assert torch.equal(load_checkpoint(path, kind="state")["x"], torch.ones(3))
+    assert not (tmp_path / "state.pt.tmp").exists()
+
+
+class _Loss(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.ones(2))
+
+    def forward(self, x):
+        return TensorDict({"loss_critic": (self.w * x).sum()}, [])
+
+
+def _guarded(mode):
+    loss = _Loss()
+    opt = torch.optim.Adam(loss.parameters(), lr=0.1)
+    guard = NonFiniteGuard(loss, {"optim_critic": opt}, mode=mode)
+    guard.trainer = SimpleNamespace(_optim_count=41, collected_frames=2050)
+    return loss, opt, guard
+
+
+def test_nonfinite_loss_raises_naming_term_and_step():
+    loss, _, _ = _guarded("raise")
+    with pytest.raises(NonFiniteError, match=r"loss_critic.*_Loss at learning step 41 \(env step 2050\)"):
+        loss(torch.tensor([1.0, float("nan")]))
+
+
+def test_nonfinite_gradient_raises_naming_optimiser_and_parameter():
+    loss, opt, _ = _guarded("raise")
+    out = loss(torch.tensor([1.0, 2.0]))["loss_critic"]
+    out.backward()
+    loss.w.grad[1] = float("inf")
+    with pytest.raises(NonFiniteError, match=r"gradient of w .*'optim_critic' at learning step 41"):
+        opt.step()
+
+
+def test_skip_mode_drops_the_step_and_counts_it():
+    loss, opt, guard = _guarded("skip")
+    loss(torch.tensor([1.0, float("nan")]))["loss_critic"].backward()
+    before = loss.w.detach().clone()
+    opt.step()
+    assert torch.equal(loss.w.detach(), before) and guard.skipped == 1
+    opt.zero_grad()
+    loss(torch.tensor([1.0, 2.0]))["loss_critic"].backward()
+    opt.step()  # finite: the step happens
+    assert not torch.equal(loss.w.detach(), before) and guard.skipped == 1
+
+
+def test_nonfinite_observation_names_the_key():
+    _, _, guard = _guarded("skip")  # observations always raise
+    batch = TensorDict({"observation": torch.zeros(50, 6), ("next", "reward"): torch.zeros(50, 1)},
+                       [50])
+    guard.check_batch(batch)
+    batch["observation"][7, 2] = float("nan")
+    with pytest.raises(NonFiniteError, match="'observation' at step 7 .*env step 2050"):
+        guard.check_batch(batch)
+
+
+CFG = ROOT / "recipes" / "config_td3_her.yaml"
+RGCRL_CFG = ROOT / "recipes" / "config_rgcrl.yaml"
+
+
+@pytest.mark.parametrize("override, field", [
+    (["env.task=Stack2"], "env.task"),
+    (["attack.delta_a=-0.1"], "attack.delta_a"),
+    (["attack.delta_m=-1"], "attack.delta_m"),
+    (["attack.omega=1.5"], "attack.omega"),
+    (["attack.whitebox_steps=0"], "attack.whitebox_steps"),
+    (["replay.batch_size=512", "replay.buffer_transitions=100"], "replay.batch_size"),
+    (["optim.lr_critic=nan"], "optim.lr_critic"),
+    (["optim.on_nonfinite=ignore"], "optim.on_nonfinite"),
+    (["checkpoint.every_epochs=0"], "checkpoint.every_epochs"),
+    (["resume=maybe"], "resume"),
+    (["eval.final_episodes=-3"], "eval.final_episodes"),
+])
+def test_bad_input_fails_before_work(override, field):
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        validate(load_config(CFG, override))
+
+
+@pytest.mark.parametrize("override, field", [
+    (["rgcac.beta=-0.1"], "rgcac.beta"),
+    (["rgcac.lambda_init=0"], "rgcac.lambda_init"),
+])
+def test_bad_rgcrl_input_fails_before_work(override, field):
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        validate_rgcrl(load_config(RGCRL_CFG, override))
+
+
+def test_same_seed_same_first_losses(tmp_path):
+    """Determinism on CPU: two runs with one seed log identical losses at every epoch."""
+    recipe = load_recipe("rgcrl")
+    curves = []
+    for name in ("a", "b"):
+        recipe.main([*TINY, f"logger.out_dir={tmp_path}", "logger.backend=none",
+                     f"logger.exp_name={name}"])
+        curve = json.loads((tmp_path / name / "summary.json").read_text())["curve"]
+        curves.append([{k: v for k, v in row.items() if k.startswith("train/")} for row in curve])
+    assert curves[0] == curves[1] and "train/loss_lambda" in curves[0][0]
