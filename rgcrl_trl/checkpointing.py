@@ -165,10 +165,13 @@ class RunState(TrainerHookBase):
             raise ValueError(f"cannot resume {str(self.path)!r} with a different config: "
                              f"{diff}; only {list(RESUMABLE_OVERRIDES)} may change")
         self.trainer.load_state_dict(state["trainer"])
-        if self.trainer.collected_frames >= self.trainer.total_frames:
+        if self.trainer.collected_frames >= self.trainer.total_frames \
+                and (self.run_dir / CHECKPOINT_FILE).is_file():
             raise ValueError(
                 f"{str(self.path)!r} is a completed run ({self.trainer.collected_frames} of "
                 f"{self.trainer.total_frames} env steps); raise collector.epochs to train on")
+        # (all steps done but no checkpoint.pt: killed during the final evaluation;
+        # rgcrl_trl.pipeline.train then only writes the final artifacts)
         self.episodes = int(state["episodes"])
         torch.set_rng_state(state["torch_rng"])
         for name, g in self.generators.items():

@@ -167,6 +167,9 @@ def train(trainer) -> bool:
     """``trainer.train()``, stopping cleanly on SIGINT / SIGTERM: the current episode's
     learning steps finish, ``state.pt`` is written, and the run can be resumed. Returns
     whether the run completed."""
+    if trainer.collected_frames >= trainer.total_frames:  # resumed after its last episode
+        trainer._shutdown_hook()  # final evaluation, checkpoint.pt, summary.json
+        return True
     with trainer.stop_on_signal():
         trainer.train()
     return not trainer._stop_training

@@ -209,3 +209,21 @@ def test_same_seed_same_first_losses(tmp_path):
         curve = json.loads((tmp_path / name / "summary.json").read_text())["curve"]
         curves.append([{k: v for k, v in row.items() if k.startswith("train/")} for row in curve])
     assert curves[0] == curves[1] and "train/loss_lambda" in curves[0][0]
+
+
+def test_resume_after_a_kill_during_the_final_evaluation(tmp_path):
+    """state.pt says every step is done but checkpoint.pt was never written: resuming writes
+    the final artifacts without training one more episode."""
+    recipe = load_recipe("td3_her")
+    base = [*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}", "logger.exp_name=run",
+            "checkpoint.keep_state=true"]
+    recipe.main(base)
+    run = tmp_path / "run"
+    expected = load_checkpoint(run / "checkpoint.pt")
+    (run / "checkpoint.pt").unlink()
+    (run / "summary.json").unlink()
+    assert recipe.main([*base, "resume=true"]).final_artifacts.completed
+    got = load_checkpoint(run / "checkpoint.pt")
+    assert got["counters"] == expected["counters"] == {"collected_frames": 200, "optim_steps": 12}
+    for key in expected["loss"]:
+        assert torch.equal(got["loss"][key], expected["loss"][key]), key
