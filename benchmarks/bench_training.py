@@ -1,0 +1,574 @@
+"""Training-speed table of issue #7: every figure a ratio taken in one run, on one machine.
+
+    python benchmarks/bench_training.py            # full table (~15-25 min on a shared 2-core box)
+    python benchmarks/bench_training.py --short    # quick check (~3-5 min)
+    python benchmarks/bench_training.py --only update her --json out.json
+
+Sections (each prints one markdown table; ``--only`` picks some):
+
+``sim``      raw simulator rate, random actions, gymnasium env and the TorchRL wrapper;
+``matmul``   this machine's sgemm rate (the denominator of every floating-point floor);
+``update``   one learning step (critic + 1/2 actor + optimisers + target update) on a
+             PickAndPlace batch of 256, its matmul FLOPs (``FlopCounterMode``) and its
+             floor = FLOPs / sgemm rate; TorchRL's TD3 path beside the fused stepper;
+``her``      HER sample time per batch of 256 at fills of 1e4, 1e5, 1e6 transitions, the
+             whole-episode Transform path beside the two-step gather;
+``attacks``  white-box, black-box and mixed attack time per batch of 256 states;
+``loops``    TD3-HER, RGCRL (the recipes as wired) and SB3 TD3 + ``HerReplayBuffer`` at equal
+             settings, env steps/s of the training loop, CPU-seconds per env step, and the
+             projected time of the paper's full PickAndPlace run (2e6 env steps, L = 50);
+``memory``   peak resident memory of a process holding a full 1e6-transition PickAndPlace
+             HER buffer (one real episode's keys, replicated), in a subprocess.
+
+Speeds are ratios against a baseline measured in the same run (the machine is shared; GUIDE
+Sec. 4). ``--threads`` (default 1) is torch's thread count everywhere. CPU seconds
+(``time.process_time``) are given beside wall time: on a shared machine they are the better
+estimate of what a run costs on a quiet one.
+
+What it does not do: it does not train to convergence (speed only) and it does not assert
+any target; the table says which are met.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import functools
+import importlib.util
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+TASKS = ("Reach", "Push", "PickAndPlace")
+T = 50
+FULL_RUN_STEPS = 800 * 50 * 50      # paper: PickAndPlace, 800 epochs x 50 episodes x 50 steps
+FULL_RUN_BUDGET_MIN = 150
+BATCH = 256
+
+
+# --------------------------------------------------------------------------- helpers
+def md_table(title: str, head: list[str], rows: list[list]) -> str:
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+        return str(v)
+    lines = [f"### {title}", "", "| " + " | ".join(head) + " |",
+             "| " + " | ".join("---" for _ in head) + " |"]
+    lines += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def timed(fn, repeats: int, warmup: int = 1) -> tuple[list[float], list[float]]:
+    """``(wall, cpu)`` seconds of ``repeats`` calls of ``fn`` after ``warmup`` calls.
+
+    CPU time is this thread's (``time.thread_time``; torch runs its ops in the calling thread
+    at 1 thread): unlike wall time it does not count the time the scheduler gave to the
+    machine's other processes.
+    """
+    for _ in range(warmup):
+        fn()
+    wall, cpu = [], []
+    for _ in range(repeats):
+        c0, t0 = time.thread_time(), time.perf_counter()
+        fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    return wall, cpu
+
+
+def load_recipe(name: str):
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+# --------------------------------------------------------------------------- matmul rate
+def matmul_rate(n: int = 1024, repeats: int = 10) -> dict:
+    """sgemm GFLOP/s of an n x n x n product and of the update's own 256 x 256 x 256 shape."""
+    out = {}
+    for m in (n, BATCH):
+        a, b = torch.randn(m, m), torch.randn(m, m)
+        reps = repeats if m == n else repeats * 50
+        wall, cpu = timed(lambda: torch.mm(a, b), reps, warmup=3)
+        out[m] = 2 * m ** 3 / min(statistics.median(wall), statistics.median(cpu)) / 1e9
+    return {"gflops_peak": max(out.values()), "gflops_1024": out[n], "gflops_256": out[BATCH]}
+
+
+# --------------------------------------------------------------------------- simulator
+def sim_rates(steps: int) -> list[dict]:
+    import gymnasium as gym
+    from rgcrl_trl.envs import _quiet_c_stdout, make_env, resolve_task
+
+    rows = []
+    for task in TASKS:
+        with _quiet_c_stdout():
+            genv = gym.make(resolve_task(task), max_episode_steps=T)
+        genv.reset(seed=0)
+        genv.action_space.seed(0)
+        c0, t0 = time.process_time(), time.perf_counter()
+        for _ in range(steps):
+            _, _, term, trunc, _ = genv.step(genv.action_space.sample())
+            if term or trunc:
+                genv.reset()
+        raw, raw_cpu = steps / (time.perf_counter() - t0), (time.process_time() - c0) / steps
+        genv.close()
+        env = make_env(task, seed=0)
+        env.rollout(T, break_when_any_done=False)  # warm-up
+        c0, t0 = time.process_time(), time.perf_counter()
+        env.rollout(steps, break_when_any_done=False)
+        wrapped, wrapped_cpu = steps / (time.perf_counter() - t0), (time.process_time() - c0) / steps
+        env.close()
+        rows.append({"task": task, "raw_steps_per_s": raw, "raw_cpu_ms": raw_cpu * 1e3,
+                     "torchrl_steps_per_s": wrapped, "torchrl_cpu_ms": wrapped_cpu * 1e3})
+    return rows
+
+
+# --------------------------------------------------------------------------- one update
+def synthetic_batch(env, n: int = BATCH, seed: int = 0):
+    """A batch with the keys and shapes of a HER-relabelled PickAndPlace sample."""
+    from tensordict import TensorDict
+
+    g = torch.Generator().manual_seed(seed)
+    o = env.observation_spec["observation"].shape[-1]
+    gd = env.observation_spec["desired_goal"].shape[-1]
+    a = env.full_action_spec["action"].shape[-1]
+    r = lambda *s: torch.randn(n, *s, generator=g)  # noqa: E731
+    obs = r(o)
+    return TensorDict({
+        "observation": obs, "desired_goal": r(gd), "achieved_goal": r(gd),
+        "action": torch.rand(n, a, generator=g) * 2 - 1,
+        "observation_perturbed": obs + 0.002 * r(o),
+        "next": {"observation": r(o), "desired_goal": r(gd), "achieved_goal": r(gd),
+                 "reward": -torch.ones(n, 1), "done": torch.zeros(n, 1, dtype=torch.bool),
+                 "terminated": torch.zeros(n, 1, dtype=torch.bool)},
+    }, [n])
+
+
+def build_update(env, method: str, variant: str):
+    """``(step_fn, loss)``: one learning step (stepper.step + SoftUpdate) as the recipes do."""
+    from torchrl.objectives import SoftUpdate, TD3Loss
+    from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
+
+    from rgcrl_trl.models import make_actor_critic
+    from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
+    from rgcrl_trl.pipeline import trainable
+
+    torch.manual_seed(0)
+    actor, critic, normalizer = make_actor_critic(env)
+    normalizer.update(synthetic_batch(env, 1000, seed=1))
+    spec = env.full_action_spec["action"]
+    adam = functools.partial(torch.optim.Adam, lr=1e-3)
+    if variant.endswith("+fused adam"):
+        adam = functools.partial(torch.optim.Adam, lr=1e-3, fused=True)
+    if method == "td3":
+        loss = TD3Loss(actor, critic, action_spec=spec, num_qvalue_nets=2, policy_noise=0.2,
+                       noise_clip=0.5, loss_function="l2")
+    else:
+        loss = RGCACLoss(actor, critic, action_spec=spec, num_qvalue_nets=2, policy_noise=0.2,
+                         noise_clip=0.5, beta=0.015)
+    loss.make_value_estimator(gamma=0.98)
+    target = SoftUpdate(loss, tau=0.005)
+    oa, oc = adam(trainable(loss.actor_network_params)), adam(trainable(loss.qvalue_network_params))
+    fused = variant.startswith("fused")
+    if method == "td3":
+        if fused:
+            from rgcrl_trl.objectives.fused import FusedTD3OptimizationStepper
+            stepper = FusedTD3OptimizationStepper(oa, oc, policy_update_delay=2)
+        else:
+            stepper = TD3OptimizationStepper(oa, oc, policy_update_delay=2)
+    else:
+        ol = adam([loss.log_lambda])
+        kw = {} if not _has_fused_option() else {"fused": fused}
+        stepper = RGCACOptimizationStepper(oa, oc, ol, policy_update_delay=2, **kw)
+
+    class _Trainer:  # what a stepper reads from torchrl's Trainer
+        loss_module = loss
+        clip_grad_norm, clip_norm, replay_buffer = True, None, None
+
+        @staticmethod
+        def compute_loss(td, method=None):
+            return loss(td) if method is None else getattr(loss, method)(td)
+
+    batch = synthetic_batch(env)
+
+    def step():
+        stepper.step(_Trainer, batch)
+        target.step()
+    return step
+
+
+def _has_fused_option() -> bool:
+    import inspect
+    from rgcrl_trl.objectives.rgcac import RGCACOptimizationStepper
+    return "fused" in inspect.signature(RGCACOptimizationStepper.__init__).parameters
+
+
+def update_variants() -> list[tuple[str, str]]:
+    out = [("td3", "torchrl TD3Loss + TD3OptimizationStepper")]
+    try:
+        import rgcrl_trl.objectives.fused  # noqa: F401
+        out += [("td3", "fused stepper"), ("td3", "fused stepper +fused adam")]
+    except ImportError:
+        pass
+    out += [("rgcac", "RGCACLoss + RGCACOptimizationStepper")]
+    if _has_fused_option():
+        out += [("rgcac", "fused RGCAC stepper"), ("rgcac", "fused RGCAC stepper +fused adam")]
+    return out
+
+
+def count_update_flops(step) -> float:
+    """Matmul FLOPs of one learning step, averaged over a critic-only and a critic+actor step."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        step()
+        step()
+    return counter.get_total_flops() / 2
+
+
+def update_times(env, repeats: int, rate: float) -> list[dict]:
+    rows = []
+    steps = {v: build_update(env, m, v) for m, v in update_variants()}
+    flops = {}
+    for v, step in steps.items():
+        for _ in range(4):
+            step()  # warm-up (lazy init, allocator)
+        flops[v] = count_update_flops(step)
+    wall, cpu = {v: [] for v in steps}, {v: [] for v in steps}
+    for _ in range(repeats):           # interleaved rounds: the load changes over time
+        for v, step in steps.items():
+            c0, t0 = time.thread_time(), time.perf_counter()
+            step()
+            step()                     # a pair = one critic-only + one critic+actor step
+            wall[v].append((time.perf_counter() - t0) / 2)
+            cpu[v].append((time.thread_time() - c0) / 2)
+    base = statistics.median(cpu[next(iter(steps))])
+    for (m, v) in update_variants():
+        ms = statistics.median(cpu[v]) * 1e3
+        floor_ms = flops[v] / (rate * 1e9) * 1e3
+        rows.append({"method": m, "variant": v, "ms": ms,
+                     "wall_ms": statistics.median(wall[v]) * 1e3, "gflop": flops[v] / 1e9,
+                     "floor_ms": floor_ms, "x_floor": ms / floor_ms,
+                     "x_td3_torchrl": ms / (base * 1e3)})
+    return rows
+
+
+# --------------------------------------------------------------------------- HER sampling
+def her_times(fills, repeats: int) -> list[dict]:
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.data.replay_buffers import RandomSampler
+
+    from bench_her import random_episodes
+    from rgcrl_trl.envs import GoalReward
+    from rgcrl_trl.her import HERTransform, make_her_replay_buffer
+
+    reward = GoalReward(0.05)
+    variants = {"Transform on whole episodes": lambda: TensorDictReplayBuffer(
+        storage=LazyTensorStorage(10**6 // T), sampler=RandomSampler(), batch_size=BATCH,
+        transform=HERTransform(reward, T))}
+    buffer_type = type(make_her_replay_buffer(reward, episode_length=T,
+                                              buffer_transitions=10 * T, batch_size=BATCH))
+    if buffer_type is not TensorDictReplayBuffer:
+        variants["make_her_replay_buffer (two-step gather)"] = lambda: make_her_replay_buffer(
+            reward, episode_length=T, buffer_transitions=10**6, batch_size=BATCH)
+    rows = []
+    for fill in fills:
+        bufs = {name: make() for name, make in variants.items()}
+        n_ep = fill // T
+        for start in range(0, n_ep, 1000):
+            chunk = random_episodes(min(1000, n_ep - start))
+            for rb in bufs.values():
+                rb.extend(chunk)
+        wall, cpu = {name: [] for name in bufs}, {name: [] for name in bufs}
+        for rb in bufs.values():
+            for _ in range(10):
+                rb.sample()
+        for _ in range(repeats):          # interleaved: both samplers see the same load
+            for name, rb in bufs.items():
+                c0, t0 = time.thread_time(), time.perf_counter()
+                rb.sample()
+                wall[name].append(time.perf_counter() - t0)
+                cpu[name].append(time.thread_time() - c0)
+        for name in bufs:
+            rows.append({"variant": name, "fill": fill,
+                         "ms": statistics.median(cpu[name]) * 1e3,
+                         "mean_ms": statistics.fmean(cpu[name]) * 1e3,
+                         "wall_ms": statistics.median(wall[name]) * 1e3})
+        del bufs
+    for r in rows:
+        first = next(x for x in rows if x["variant"] == r["variant"])
+        r["x_first_fill"] = r["ms"] / first["ms"]
+    return rows
+
+
+# --------------------------------------------------------------------------- attacks
+def attack_times(task: str, repeats: int, update_ms: float | None) -> list[dict]:
+    from rgcrl_trl.attacks import make_attack
+    from rgcrl_trl.attacks.measure import collect_states
+    from rgcrl_trl.envs import make_env
+    from rgcrl_trl.models import make_actor_critic
+
+    torch.manual_seed(0)
+    env = make_env(task, seed=0)
+    actor, _, normalizer = make_actor_critic(env)
+    states = collect_states(env, actor, BATCH)
+    normalizer.update(states)
+    budget = dict(delta_m=0.002, delta_a=0.002)   # the calibrated defaults (config)
+    wb = make_attack("whitebox", actor, seed=0, **budget)
+    bb = make_attack("blackbox", actor, seed=0, iterations=10, **budget)
+    rows = []
+    with torch.no_grad():
+        fwd = statistics.median(timed(lambda: actor(states.copy()), 50)[1]) * 1e3
+        t_wb = statistics.median(timed(lambda: wb.perturb(states), repeats)[1]) * 1e3
+        t_bb = statistics.median(timed(lambda: bb.perturb(states), max(2, repeats // 2))[1]) * 1e3
+        f_wb = float(wb.divergence(states).mean())
+        f_bb = float(bb.divergence(states).mean())
+    t_mix = 0.9 * t_wb + 0.1 * t_bb
+    for name, ms, f in (("white-box (J=10)", t_wb, f_wb), ("black-box (I=10, C=256)", t_bb, f_bb),
+                        ("mixed, expected (0.9 wb + 0.1 bb)", t_mix, 0.9 * f_wb + 0.1 * f_bb)):
+        rows.append({"task": task, "attack": name, "ms": ms, "x_policy_fwd": ms / fwd,
+                     "x_td3_update": (ms / update_ms) if update_ms else float("nan"),
+                     "mean_f": f})
+    return rows
+
+
+# --------------------------------------------------------------------------- loops
+@contextlib.contextmanager
+def proposed_wiring(module):
+    """The recipe with the wiring changes this issue proposes (fused stepper, fused Adam)."""
+    from rgcrl_trl.objectives.fused import FusedTD3OptimizationStepper
+
+    adam = torch.optim.Adam
+    saved = getattr(module, "TD3OptimizationStepper", None)
+    torch.optim.Adam = functools.partial(adam, fused=True)
+    if saved is not None:
+        module.TD3OptimizationStepper = FusedTD3OptimizationStepper
+    try:
+        yield
+    finally:
+        torch.optim.Adam = adam
+        if saved is not None:
+            module.TD3OptimizationStepper = saved
+
+
+def recipe_loop(name: str, task: str, episodes: int, tmp: str, wiring: bool = False) -> dict:
+    """Steady-state rate of a recipe: wall and CPU time from the end of its first episode to
+    the end of its last one (setup, first episode and evaluation excluded), read at
+    ``EpochEvaluation``'s per-episode call."""
+    from rgcrl_trl.training import EpochEvaluation
+
+    module = load_recipe(name)
+    args = [f"env.task={task}", "collector.epochs=1", f"collector.episodes_per_epoch={episodes}",
+            "eval.episodes=1", "eval.final_episodes=1", "eval.attacked=false",
+            "logger.backend=none", "logger.progress_bar=false", f"logger.out_dir={tmp}",
+            f"logger.exp_name={name}_{task}_{int(wiring)}", f"threads={torch.get_num_threads()}"]
+    ctx = proposed_wiring(module) if wiring else contextlib.nullcontext()
+    marks, call = [], EpochEvaluation.__call__
+
+    def marked(self, batch):
+        marks.append((time.perf_counter(), time.process_time()))
+        return call(self, batch)
+    EpochEvaluation.__call__ = marked
+    try:
+        with ctx:
+            module.main(args)
+    finally:
+        EpochEvaluation.__call__ = call
+    steps = (len(marks) - 1) * T
+    wall, cpu = marks[-1][0] - marks[0][0], marks[-1][1] - marks[0][1]
+    return {"steps_per_s": steps / wall, "cpu_s_per_step": cpu / steps, "wall_s": wall}
+
+
+def sb3_loop(task: str, episodes: int, warmup_episodes: int = 2) -> dict:
+    """SB3 TD3 + HerReplayBuffer at the recipes' settings, timed after a warm-up."""
+    from stable_baselines3 import TD3, HerReplayBuffer
+    from stable_baselines3.common.noise import NormalActionNoise
+    import numpy as np
+
+    from rgcrl_trl.envs import make_env
+
+    tenv = make_env(task, seed=0)   # kept alive: closing the wrapper disconnects pybullet
+    genv = tenv._env                # same gym env: 50 fixed steps, success not terminal
+    act_dim = genv.action_space.shape[0]
+    model = TD3(
+        "MultiInputPolicy", genv, learning_rate=1e-3, buffer_size=10**6, batch_size=BATCH,
+        gamma=0.98, tau=0.005, policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5,
+        train_freq=(1, "episode"), gradient_steps=-1,       # L = T learning steps per episode
+        learning_starts=T, action_noise=NormalActionNoise(np.zeros(act_dim), 0.2 * np.ones(act_dim)),
+        replay_buffer_class=HerReplayBuffer,
+        replay_buffer_kwargs=dict(n_sampled_goal=4, goal_selection_strategy="future"),
+        policy_kwargs=dict(net_arch=[256, 256]), seed=0, device="cpu", verbose=0)
+    model.learn(warmup_episodes * T)
+    c0, t0 = time.process_time(), time.perf_counter()
+    model.learn(episodes * T, reset_num_timesteps=False)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    steps = episodes * T
+    del model, tenv
+    return {"steps_per_s": steps / wall, "cpu_s_per_step": cpu / steps, "wall_s": wall}
+
+
+def loops(task: str, episodes: int) -> list[dict]:
+    runs = [("TD3-HER (recipe as wired)", lambda tmp: recipe_loop("td3_her", task, episodes, tmp))]
+    try:
+        import rgcrl_trl.objectives.fused  # noqa: F401
+        runs.append(("TD3-HER (proposed wiring: fused stepper + fused Adam)",
+                     lambda tmp: recipe_loop("td3_her", task, episodes, tmp, wiring=True)))
+    except ImportError:
+        pass
+    runs.append(("RGCRL (recipe as wired)", lambda tmp: recipe_loop("rgcrl", task, episodes, tmp)))
+    if len(runs) > 2:
+        runs.append(("RGCRL (proposed wiring: + fused Adam)",
+                     lambda tmp: recipe_loop("rgcrl", task, episodes, tmp, wiring=True)))
+    try:
+        import stable_baselines3  # noqa: F401
+        runs.insert(0, ("SB3 TD3 + HerReplayBuffer", lambda tmp: sb3_loop(task, episodes)))
+    except ImportError:
+        print("stable-baselines3 not installed (pip install -e .[bench]); SB3 row skipped")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, run in runs:
+            r = run(tmp)
+            r["loop"] = name
+            rows.append(r)
+            print(f"  {name}: {r['steps_per_s']:.1f} env steps/s", flush=True)
+    sb3 = next((r for r in rows if r["loop"].startswith("SB3")), None)
+    td3 = next(r for r in rows if r["loop"].startswith("TD3-HER (recipe"))
+    for r in rows:
+        r["x_sb3_speed"] = r["steps_per_s"] / sb3["steps_per_s"] if sb3 else float("nan")
+        r["x_sb3_speed_cpu"] = (sb3["cpu_s_per_step"] / r["cpu_s_per_step"]) if sb3 else float("nan")
+        r["x_td3_time"] = r["cpu_s_per_step"] / td3["cpu_s_per_step"]
+        r["full_run_min_wall"] = FULL_RUN_STEPS / r["steps_per_s"] / 60
+        r["full_run_min_cpu"] = FULL_RUN_STEPS * r["cpu_s_per_step"] / 60
+    return rows
+
+
+# --------------------------------------------------------------------------- memory
+MEMORY_CHILD = r"""
+import re, sys, torch
+def hwm():  # peak RSS in KiB; VmHWM starts afresh at exec (ru_maxrss is inherited from the parent)
+    return int(re.search(r"VmHWM:\s+(\d+)", open("/proc/self/status").read()).group(1))
+torch.set_num_threads(1)
+from rgcrl_trl.envs import goal_reward_fn, make_env
+from rgcrl_trl.her import make_her_replay_buffer
+task, n = sys.argv[1], int(sys.argv[2])
+env = make_env(task, seed=0)
+ep = env.rollout(50, break_when_any_done=False).exclude("collector")
+base = hwm()
+rb = make_her_replay_buffer(goal_reward_fn(env), episode_length=50, buffer_transitions=n)
+chunk = ep.unsqueeze(0).expand(500, 50).clone()
+for _ in range(n // 50 // 500):
+    rb.extend(chunk)
+for _ in range(20):
+    rb.sample()
+peak = hwm()
+nbytes = sum(v.numel() * v.element_size() for v in rb.storage._storage.values(True, True))
+print(len(rb) * 50, base, peak, nbytes)
+"""
+
+
+def memory(task: str = "PickAndPlace", transitions: int = 10**6) -> dict:
+    out = subprocess.run([sys.executable, "-c", MEMORY_CHILD, task, str(transitions)],
+                         capture_output=True, text=True, check=True, cwd=ROOT)
+    stored, base, peak, nbytes = map(int, out.stdout.split()[-4:])
+    return {"task": task, "transitions": stored, "rss_before_buffer_mib": base / 1024,
+            "peak_rss_mib": peak / 1024, "storage_mib": nbytes / 2**20}
+
+
+# --------------------------------------------------------------------------- main
+SECTIONS = ("sim", "matmul", "update", "her", "attacks", "loops", "memory")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--short", action="store_true", help="quick check: fewer steps and repeats")
+    p.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS))
+    p.add_argument("--task", default="PickAndPlace", help="task of the loops and attacks")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--json", help="also write every row to this file")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    short = args.short
+    res: dict = {"argv": sys.argv[1:], "threads": args.threads, "date": time.strftime("%Y-%m-%d %H:%M"),
+                 "torch": torch.__version__}
+    tables = []
+    print(f"bench_training: {res['date']}, torch {torch.__version__}, threads {args.threads}, "
+          f"{'short' if short else 'full'} mode, loadavg {open('/proc/loadavg').read().split()[:3]}",
+          flush=True)
+
+    from rgcrl_trl.envs import make_env
+    env = make_env(args.task, seed=0)
+    res["matmul"] = matmul_rate(repeats=5 if short else 20)
+    rate = res["matmul"]["gflops_peak"]
+    if "matmul" in args.only:
+        m = res["matmul"]
+        tables.append(md_table("sgemm rate (the floor's denominator)", ["shape", "GFLOP/s"],
+                               [["1024 x 1024 x 1024", m["gflops_1024"]],
+                                ["256 x 256 x 256", m["gflops_256"]]]))
+    if "sim" in args.only:
+        rows = res["sim"] = sim_rates(300 if short else 2000)
+        tables.append(md_table("Simulator, random actions",
+                               ["task", "raw gym steps/s", "raw CPU ms / step",
+                                "TorchRL GymWrapper steps/s", "its CPU ms / step"],
+                               [[r["task"], r["raw_steps_per_s"], r["raw_cpu_ms"],
+                                 r["torchrl_steps_per_s"], r["torchrl_cpu_ms"]] for r in rows]))
+    update_ms = None
+    if "update" in args.only:
+        rows = res["update"] = update_times(env, 15 if short else 100, rate)
+        update_ms = rows[0]["ms"]
+        tables.append(md_table(
+            f"One learning step, {args.task} batch {BATCH} (floor = matmul FLOPs / {rate:.0f} GFLOP/s)",
+            ["loss", "stepper", "CPU ms", "wall ms", "GFLOP", "floor ms", "x floor",
+             "x torchrl TD3"],
+            [[r["method"], r["variant"], r["ms"], r["wall_ms"], r["gflop"], r["floor_ms"], r["x_floor"],
+              r["x_td3_torchrl"]] for r in rows]))
+    if "her" in args.only:
+        rows = res["her"] = her_times((10**4, 10**5, 10**6), 50 if short else 300)
+        tables.append(md_table("HER sample, batch 256, PickAndPlace dimensions",
+                               ["sampler", "fill", "median CPU ms", "mean CPU ms",
+                                "median wall ms", "x at 1e4 (CPU)"],
+                               [[r["variant"], f"{r['fill']:.0e}", r["ms"], r["mean_ms"],
+                                 r["wall_ms"], r["x_first_fill"]] for r in rows]))
+    if "attacks" in args.only:
+        rows = res["attacks"] = attack_times(args.task, 3 if short else 10, update_ms)
+        if not short and args.task != "Reach":
+            rows += attack_times("Reach", 10, update_ms)
+        tables.append(md_table(
+            "Attacks, batch 256, random actor with fitted normaliser, budget 0.002 / 0.002",
+            ["task", "attack", "CPU ms", "x policy forward", "x TD3 update (torchrl)", "mean f"],
+            [[r["task"], r["attack"], r["ms"], r["x_policy_fwd"], r["x_td3_update"], r["mean_f"]]
+             for r in rows]))
+    if "loops" in args.only:
+        rows = res["loops"] = loops(args.task, 4 if short else 16)
+        tables.append(md_table(
+            f"Training loops, {args.task}, L = 50 learning steps per 50-step episode, batch 256",
+            ["loop", "CPU ms / env step", "x SB3 speed (CPU)", "x TD3-HER time (CPU)",
+             "env steps/s (wall)", "x SB3 speed (wall)", "full run, min (CPU)",
+             "full run, min (wall)"],
+            [[r["loop"], r["cpu_s_per_step"] * 1e3, r["x_sb3_speed_cpu"], r["x_td3_time"],
+              r["steps_per_s"], r["x_sb3_speed"], r["full_run_min_cpu"], r["full_run_min_wall"]]
+             for r in rows]))
+    if "memory" in args.only:
+        r = res["memory"] = memory(args.task, 10**6)
+        tables.append(md_table("Peak memory, full HER buffer (subprocess)",
+                               ["task", "transitions", "RSS before buffer MiB", "peak RSS MiB",
+                                "storage MiB"],
+                               [[r["task"], r["transitions"], r["rss_before_buffer_mib"],
+                                 r["peak_rss_mib"], r["storage_mib"]]]))
+    print("\n\n".join(tables))
+    print(f"\nloadavg at the end: {open('/proc/loadavg').read().split()[:3]}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1, default=float))
+    return res
+
+
+if __name__ == "__main__":
+    main()
