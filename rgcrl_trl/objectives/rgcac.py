@@ -42,7 +42,8 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import TD3Loss
-from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
+
+from .fused import FusedTD3, FusedTD3OptimizationStepper, Unsupported, _detached
 
 
 class RGCACLoss(TD3Loss):
@@ -162,15 +163,23 @@ class RGCACLoss(TD3Loss):
         }, [])
 
 
-class RGCACOptimizationStepper(TD3OptimizationStepper):
+class RGCACOptimizationStepper(FusedTD3OptimizationStepper):
     """Algorithm 2, lines 15-17: critic step every call; actor and lambda steps every
-    ``policy_update_delay`` calls (the dual step reuses the f computed by the actor step)."""
+    ``policy_update_delay`` calls (the dual step reuses the f computed by the actor step).
+
+    ``fused`` (``"auto"`` by default) computes the same losses on the loss's weight tensors
+    (:mod:`rgcrl_trl.objectives.fused`: batched twin critics, inputs normalised once, the
+    clean and perturbed actor passes in one batch) when the loss's networks are the
+    project's; ``False`` always runs the loss's TensorDict methods. Both give the same
+    numbers up to float rounding (``tests/test_fused.py``).
+    """
 
     def __init__(self, optimizer_actor, optimizer_critic, optimizer_lambda, *,
-                 policy_update_delay: int = 2, zero_grad_set_to_none: bool = True):
+                 policy_update_delay: int = 2, zero_grad_set_to_none: bool = True,
+                 fused="auto"):
         super().__init__(optimizer_actor, optimizer_critic,
                          policy_update_delay=policy_update_delay,
-                         zero_grad_set_to_none=zero_grad_set_to_none)
+                         zero_grad_set_to_none=zero_grad_set_to_none, fused=fused)
         self.optimizer_lambda = optimizer_lambda
         self._last_actor_metrics: dict = {}  # reported on critic-only steps (stable keys)
 
@@ -181,17 +190,36 @@ class RGCACOptimizationStepper(TD3OptimizationStepper):
         super().load_state_dict(state_dict)
         self.optimizer_lambda.load_state_dict(state_dict["optimizer_lambda"])
 
+    def core(self, loss) -> FusedTD3 | None:
+        core = super().core(loss)
+        if core is not None and loss.tensor_keys.observation != core.obs_key:
+            if self.fused is True:
+                raise Unsupported("fused path: RGCACLoss's observation key is not the actor's")
+            self._core = core = None
+        return core
+
     def step(self, trainer, sub_batch: TensorDictBase) -> TensorDictBase:
         loss = trainer.loss_module
+        core = self.core(loss)
+        fused = core is not None and core.supports(sub_batch)
         self._update_counter += 1
         none = self.zero_grad_set_to_none
-        q_loss, q_meta = loss.value_loss(sub_batch)                      # Eq. 14
+        if fused:
+            obs_n, goal_n = core.inputs(sub_batch)
+            q_loss, current, _ = core.value_loss(sub_batch, obs_n, goal_n)  # Eq. 14
+            pred_value = current.detach().mean()
+        else:
+            q_loss, q_meta = loss.value_loss(sub_batch)                      # Eq. 14
+            pred_value = q_meta["pred_value"].mean()
         q_loss.backward()
         self.optimizer_critic.step()
         self.optimizer_critic.zero_grad(set_to_none=none)
-        out = {"loss_qvalue": q_loss.detach(), "pred_value": q_meta["pred_value"].mean()}
+        out = {"loss_qvalue": q_loss.detach(), "pred_value": pred_value}
         if self._update_counter % self.policy_update_delay == 0:
-            actor_loss, actor_meta = loss.actor_loss(sub_batch)           # Eq. 25
+            if fused:
+                actor_loss, actor_meta = fused_actor_loss(core, loss, sub_batch, obs_n, goal_n)
+            else:
+                actor_loss, actor_meta = loss.actor_loss(sub_batch)       # Eq. 25
             actor_loss.backward()
             self.optimizer_actor.step()
             self.optimizer_actor.zero_grad(set_to_none=none)
@@ -208,3 +236,22 @@ class RGCACOptimizationStepper(TD3OptimizationStepper):
             out[key] = self._last_actor_metrics.get(key, zero)
         out["lambda"] = loss.lambda_
         return TensorDict(out, [])
+
+
+def fused_actor_loss(core: FusedTD3, loss: RGCACLoss, batch: TensorDictBase, obs_n, goal_n):
+    """:meth:`RGCACLoss.actor_loss` on the weight tensors (Eq. 4, 24, 25); the clean and the
+    perturbed observation go through the actor as one batch of ``2B``."""
+    key = loss.tensor_keys.perturbed_observation
+    perturbed = batch.get(key, None)
+    if perturbed is None:
+        raise KeyError(f"RGCACLoss: the batch has no perturbed observation under {key!r}; run "
+                       f"a loss-side attack on the batch first (or set_keys(perturbed_observation=...))")
+    obs_p_n = core.normalize_obs(perturbed)
+    both = core.pi(core.actor, core.scale, core.bias, torch.cat([obs_n, obs_p_n]),
+                   torch.cat([goal_n, goal_n]))
+    action, action_perturbed = both.chunk(2)
+    f = torch.linalg.vector_norm(action - action_perturbed, dim=-1)         # Eq. 4
+    q = core.q(_detached(core.critic), core.inv_scale, obs_n, goal_n, action)  # [Z, B]
+    q_avg = q.mean(0)                                                      # Eq. 24
+    loss_actor = (-q_avg + loss.lambda_ * f).mean()                        # -J_a, Eq. 25
+    return loss_actor, {"f": f.detach(), "state_action_value_actor": q.detach()}
