@@ -19,8 +19,11 @@ episodes and wraps around one whole episode at a time. Sampling ``B`` elements r
    everything that depends on it: ``("next", "reward") = r(("next", "achieved_goal"), g)``
    and, if present, ``("next", "is_success")``.
 
-It returns ``[B]`` transitions. The cost is O(B * T) gathered by the storage plus O(B) here,
-independent of how full the buffer is. On ``extend`` (the inverse pass) it checks that
+It returns ``[B]`` transitions. As a plain Transform the cost is O(B * T) gathered by the
+storage plus O(B) here; :class:`HERReplayBuffer` (what :func:`make_her_replay_buffer` builds)
+skips the whole-episode gather and reads the two steps of each episode that relabelling
+needs, O(B), with the same draws and the same result. Neither depends on how full the
+buffer is. On ``extend`` (the inverse pass) it checks that
 what is written really is whole episodes of length ``T``.
 
 What it does not do: variable-length episodes (an episode that ends before ``T`` steps is
@@ -42,6 +45,7 @@ from typing import Callable
 
 import torch
 from tensordict import NestedKey, TensorDictBase
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs.transforms import Transform
 
 STRATEGIES = ("future", "final", "episode")
@@ -128,6 +132,27 @@ class HERTransform(Transform):
         rows = torch.arange(B, device=episodes.device)
         out = episodes[rows, t]  # [B] transitions (gathers every key)
         future_ag = episodes.get(self.next_achieved_goal_key)[rows, t_goal]
+        return self._relabel(out, future_ag, relabel).reshape(*tensordict.shape[:-1])
+
+    def sample_from_storage(self, episodes: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
+        """``forward(episodes[index])`` without gathering whole episodes (the two-step gather).
+
+        ``episodes`` is the ``[N, T]`` tensordict behind a storage, ``index`` the ``[B]``
+        sampled episode indices. Reads only the transition step of each sampled episode and
+        the next achieved goal at its goal step; the random draws, in the same order, and the
+        result are those of :meth:`forward` on ``episodes[index]``.
+        """
+        T = self.episode_length
+        B = index.shape[0]
+        t, t_goal, relabel = self._draw_steps(B, index.device)
+        flat_t, flat_goal = index * T + t, index * T + t_goal
+        out = episodes.apply(lambda x: x.flatten(0, 1).index_select(0, flat_t), batch_size=[B])
+        future_ag = episodes.get(self.next_achieved_goal_key).flatten(0, 1).index_select(
+            0, flat_goal)
+        return self._relabel(out, future_ag, relabel)
+
+    def _relabel(self, out: TensorDictBase, future_ag: torch.Tensor,
+                 relabel: torch.Tensor) -> TensorDictBase:
         goal = torch.where(relabel.unsqueeze(-1), future_ag, out.get(self.desired_goal_key))
         out.set(self.desired_goal_key, goal)
         out.set(self.next_desired_goal_key, goal)
@@ -137,7 +162,7 @@ class HERTransform(Transform):
         is_success = getattr(self.reward_fn, "is_success", None)
         if is_success is not None and self.next_success_key in out.keys(True):
             out.set(self.next_success_key, is_success(achieved, goal))
-        return out.reshape(*tensordict.shape[:-1])
+        return out
 
     # -- writing side (ReplayBuffer.extend calls inv) ----------------------------------
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -159,6 +184,47 @@ class HERTransform(Transform):
                 f"episode_length={self.episode_length}")
 
 
+class HERReplayBuffer(TensorDictReplayBuffer):
+    """``TensorDictReplayBuffer`` of whole episodes whose ``sample`` gathers two steps only.
+
+    With exactly one transform, a :class:`HERTransform`, a ``[N, T]`` tensor storage and a
+    plain sampler, :meth:`_sample` draws the episode indices from the sampler and lets
+    :meth:`HERTransform.sample_from_storage` read the transition step and the goal step of
+    each episode, instead of gathering ``B`` whole episodes of ``T`` steps and then picking
+    from them. Same random draws in the same order, same batch (``tests/test_her.py``), about
+    ``T / 2`` times less data read. Any other set-up (several transforms, a sample unit,
+    pinned memory, generation tracking, a custom collate function) takes
+    ``TensorDictReplayBuffer``'s own path.
+    """
+
+    def __init__(self, *args, **kwargs):
+        self._custom_collate = kwargs.get("collate_fn") is not None
+        super().__init__(*args, **kwargs)
+
+    def _her(self) -> HERTransform | None:
+        transform = self._transform
+        if (transform is None or len(transform) != 1 or not isinstance(transform[0], HERTransform)
+                or self._custom_collate or self._sample_unit is not None or self._pin_memory
+                or getattr(self._writer, "tracks_generations", False)
+                or getattr(self._storage, "ndim", 1) != 1
+                or not isinstance(getattr(self._storage, "_storage", None), TensorDictBase)):
+            return None
+        return transform[0]
+
+    def _sample(self, batch_size: int):
+        her = self._her()
+        if her is None:
+            return super()._sample(batch_size)
+        with self._replay_lock, self._write_lock:
+            index, info = self._sampler.sample(self._storage, batch_size)
+            if not (isinstance(index, torch.Tensor) and index.ndim == 1):
+                raise RuntimeError(f"HERReplayBuffer: the sampler returned an index of type "
+                                   f"{type(index).__name__}; expected a 1-D tensor")
+            info["index"] = index
+            data = her.sample_from_storage(self._storage._storage, index)
+        return data, info
+
+
 def make_her_replay_buffer(
     reward_fn,
     *,
@@ -169,13 +235,13 @@ def make_her_replay_buffer(
     strategy: str = "future",
     generator: torch.Generator | None = None,
     prefetch: int | None = None,
-):
-    """A ``TensorDictReplayBuffer`` of whole episodes with :class:`HERTransform` attached.
+) -> HERReplayBuffer:
+    """A :class:`HERReplayBuffer` of whole episodes with :class:`HERTransform` attached.
 
     ``buffer_transitions`` counts transitions (Table I: 1e6); the storage holds
     ``buffer_transitions // episode_length`` episodes.
     """
-    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.data import LazyTensorStorage
     from torchrl.data.replay_buffers import RandomSampler
 
     n_episodes = buffer_transitions // episode_length
@@ -186,7 +252,7 @@ def make_her_replay_buffer(
         )
     if not (isinstance(batch_size, int) and batch_size > 0):
         raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
-    return TensorDictReplayBuffer(
+    return HERReplayBuffer(
         storage=LazyTensorStorage(n_episodes),
         sampler=RandomSampler(),
         batch_size=batch_size,

@@ -137,3 +137,42 @@ def test_seeded_sampling_repeats():
     a, b = draw(), draw()
     assert torch.equal(a["desired_goal"], b["desired_goal"])
     assert torch.equal(a["observation"], b["observation"])
+
+
+@pytest.mark.parametrize("strategy", ["future", "final", "episode"])
+@pytest.mark.parametrize("n_episodes", [3, 23])   # partly filled; wrapped around
+def test_two_step_gather_equals_the_transform_path(strategy, n_episodes):
+    """make_her_replay_buffer's two-step gather: same draws, same batch as gathering whole
+    episodes and running HERTransform on them."""
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.data.replay_buffers import RandomSampler
+
+    from rgcrl_trl.her import HERReplayBuffer
+
+    fast = filled(n_episodes, capacity=5, strategy=strategy, batch=300)
+    ref = TensorDictReplayBuffer(storage=LazyTensorStorage(5), sampler=RandomSampler(),
+                                 batch_size=300, transform=HERTransform(REWARD, T, strategy=strategy))
+    for e in range(n_episodes):
+        ref.extend(episode(e).unsqueeze(0))
+    assert isinstance(fast, HERReplayBuffer) and fast._her() is not None
+    for seed in range(3):
+        torch.manual_seed(seed)
+        a = ref.sample()
+        torch.manual_seed(seed)
+        b = fast.sample()
+        assert a.batch_size == b.batch_size == torch.Size([300])
+        assert set(a.keys(True, True)) == set(b.keys(True, True))
+        for key in a.keys(True, True):
+            assert torch.equal(a[key], b[key]), key
+        assert b["next"].batch_size == torch.Size([300])
+
+
+def test_her_buffer_falls_back_with_other_transforms():
+    from torchrl.envs.transforms import ExcludeTransform
+
+    rb = filled(4, capacity=8)
+    rb.append_transform(ExcludeTransform("achieved_goal"))  # a second one: the generic path
+    assert rb._her() is None
+    s = rb.sample()
+    assert "achieved_goal" not in s.keys()
+    check_batch(s, "future", range(4))
