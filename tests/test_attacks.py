@@ -278,6 +278,60 @@ def test_gp_posterior_matches_gpytorch():
     torch.testing.assert_close(var, ref.variance.squeeze(-1).T, atol=1e-4, rtol=1e-4)
 
 
+def test_blockwise_matern_posterior_matches_gpytorch():
+    from rgcrl_trl.attacks.blackbox import _matern52_posterior
+
+    torch.manual_seed(1)
+    n, i, c, d = 4, 6, 9, 5
+    x, y, xc = torch.rand(n, i, d) * 2 - 1, torch.randn(n, i), torch.rand(n, c, d) * 2 - 1
+    lik = gpytorch.likelihoods.GaussianLikelihood(batch_shape=torch.Size([n]))
+    model = _BatchGP(x, y, lik, torch.Size([n]))
+    model.covar_module.base_kernel.lengthscale = 0.6
+    lik.noise = 1e-3
+    model.eval()
+    lik.eval()
+    with torch.no_grad():
+        ref = model(xc.transpose(0, 1).unsqueeze(-2))
+        ls = float(model.covar_module.base_kernel.lengthscale.mean())
+        noise = float(lik.noise.mean())
+        scale = float(model.covar_module.outputscale.mean())
+        mean, var = _matern52_posterior([x[..., :2], x[..., 2:]], y, [xc[..., :2], xc[..., 2:]],
+                                        ls, scale, noise)
+        # a block given as (e, s), standing for the candidates e * s
+        s = torch.rand(n, c, 1) + 0.5
+        mean2, var2 = _matern52_posterior([x[..., :2], x[..., 2:]], y,
+                                          [xc[..., :2], (xc[..., 2:] / s, s)], ls, scale, noise)
+    torch.testing.assert_close(mean, ref.mean.squeeze(-1).T, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(var, ref.variance.squeeze(-1).T, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(mean2, mean, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(var2, var, atol=1e-5, rtol=1e-4)
+
+
+@given(d=st.integers(1, 25), n=st.integers(1, 40), seed=st.integers(0, 2**16),
+       scale=st.floats(0.1, 5.0))
+@settings(max_examples=60, deadline=None)
+def test_michelot_projection_equals_sort_projection(d, n, seed, scale):
+    from rgcrl_trl.attacks.blackbox import _project_unit_l1
+
+    x = torch.randn(n, 3, d, generator=torch.Generator().manual_seed(seed)) * scale
+    torch.testing.assert_close(_project_unit_l1(x), project_l1_ball(x, 1.0), atol=1e-6, rtol=1e-5)
+
+
+def test_unit_ball_draws_are_uniform_in_the_ball():
+    from rgcrl_trl.attacks.blackbox import _unit_l1_ball
+
+    g = torch.Generator().manual_seed(0)
+    z = _unit_l1_ball((200_000,), 3, g)
+    assert (z.abs().sum(-1) <= 1 + 1e-6).all()
+    # uniform in the 3-d cross-polytope: P(||z||_1 <= r) = r^3, every orthant equally likely
+    for r in (0.5, 0.8):
+        assert abs(float((z.abs().sum(-1) <= r).float().mean()) - r ** 3) < 0.005
+    orthant = ((z > 0).long() * torch.tensor([1, 2, 4])).sum(-1)
+    assert (torch.bincount(orthant, minlength=8).float() / len(z) - 1 / 8).abs().max() < 0.005
+    ref = sample_l1_ball((200_000,), 3, 1.0, generator=g)
+    assert abs(float(ref[:, 0].abs().mean() - z[:, 0].abs().mean())) < 0.005
+
+
 def test_critic_attack_lowers_q():
     actor, critic = small_policy()
     td = batch_td((32,))

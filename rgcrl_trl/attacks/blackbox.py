@@ -8,8 +8,9 @@ best probe in ``M``, which is feasible because every probe is drawn inside the b
 
 Choices (the paper gives none of them; defaults in brackets):
 
-* Batching: one independent GP per state, all in a single batch-mode gpytorch ``ExactGP``
-  with ``batch_shape = [N]``; each iteration probes one new ``Delta`` per state, so one
+* Batching: one independent GP per state, all batched over ``N`` (a batch-mode gpytorch
+  ``ExactGP`` when hyper-parameters are fitted, else :func:`_matern52_posterior`, the same
+  exact posterior in closed form); each iteration probes one new ``Delta`` per state, so one
   iteration costs one batched policy call for the whole batch. Chosen over a single GP on
   ``(s, Delta)`` because ``f`` of different states are different functions and the
   per-state GPs are exact, small (``<= I`` points) and embarrassingly parallel.
@@ -23,12 +24,17 @@ Choices (the paper gives none of them; defaults in brackets):
   distance of uniform draws in that domain [1.0], outputscale 1, noise variance 1e-3.
   Marginal-likelihood fitting (``fit_steps`` Adam steps on the summed batch MLL) is off by
   default [0]: with ``<= I`` points per GP it is poorly determined and it dominates the cost.
-  The UCB is evaluated from the exact posterior mean and *marginal* variance computed with
-  the model's kernel (:meth:`BlackBoxAttack._posterior`, tested equal to gpytorch's own
-  q=1 posterior): gpytorch's ``model(x)`` builds the joint ``C x C`` test covariance, which
-  made one iteration ~10x slower at ``N = C = 256``.
-* Cost (measured, 1 thread, Reach, ``N = 256``, ``I = 10``, ``C = 256``): ~0.35 s per batch,
-  ~700 policy forward passes' worth; ``C = 128`` halves it for a ~5% weaker attack.
+  The UCB is evaluated from the exact posterior mean and *marginal* variance (tested equal
+  to gpytorch's own q=1 posterior): gpytorch's ``model(x)`` builds the joint ``C x C`` test
+  covariance, which made one iteration ~10x slower at ``N = C = 256``.
+* Search space: everything is drawn in the unit-ball coordinates the GP reads (the
+  projection onto a ball and uniform draws in it scale with the radius), so candidates
+  are never rescaled; only the probe sent to the policy is mapped back to the budget.
+* Cost (``benchmarks/bench_training.py``, 1 thread, ``N = 256``, ``I = 10``, ``C = 256``,
+  CPU time): PickAndPlace (19 features) ~0.45 s per batch (1.15 s before the closed-form
+  posterior, unit-ball coordinates, one uniform per coordinate and Michelot's projection),
+  Reach ~0.23 s (0.39 s), the same mean f (6 seeds); ``C = 128`` halves it for a ~5%
+  weaker attack.
 * Acquisition [``beta=2.0``]: ``UCB(Delta) = mu(Delta) + sqrt(beta) sigma(Delta)`` (botorch's
   ``UpperConfidenceBound`` definition), maximised over a fresh random candidate set per state
   and iteration [``n_candidates=256``]: a fraction ``local_frac`` [0.5] is drawn around the
@@ -71,6 +77,90 @@ def _median_distance(d: int, generator: torch.Generator, n: int = 128) -> float:
     x = sample_l1_ball((n,), d, 1.0, generator=generator, dtype=torch.float64)
     dist = torch.cdist(x, x)
     return float(dist[torch.triu_indices(n, n, 1).unbind()].median())
+
+
+def _unit_l1_ball_parts(shape, d: int, generator: torch.Generator, device=None):
+    """``(e, s)`` with ``e * s`` uniform in the unit L1 ball, ``(*shape, d)``; ``d + 1``
+    uniforms per point.
+
+    Same distribution as :func:`~rgcrl_trl.attacks.perturbation.sample_l1_ball` (signed
+    exponentials ``e`` over the sum of ``d + 1`` exponentials, ``s = 1 / sum``), with each
+    coordinate's sign and magnitude taken from one uniform ``u``: ``v = 2u - 1`` has
+    ``sign(v)`` and ``|v|`` independent, ``|v|`` uniform, so ``-log(1 - |v|)`` is Exp(1).
+    Kept as two factors so that callers fold the scale into their next operation.
+    """
+    u = torch.rand(*shape, d + 1, generator=generator, device=generator.device)
+    v = u[..., :d].mul(2).sub_(1)
+    e = v.abs().clamp_max_(1 - 2.0 ** -24).neg_().log1p_().neg_()        # Exp(1), finite
+    denom = e.sum(-1, keepdim=True).sub_(torch.log1p(-u[..., d:]))
+    return e.copysign_(v).to(device), denom.reciprocal_().to(device)
+
+
+def _unit_l1_ball(shape, d: int, generator: torch.Generator, device=None) -> torch.Tensor:
+    """``(*shape, d)`` points uniform in the unit L1 ball (:func:`_unit_l1_ball_parts`)."""
+    e, s = _unit_l1_ball_parts(shape, d, generator, device)
+    return e.mul_(s)
+
+
+def _project_unit_l1(x: torch.Tensor) -> torch.Tensor:
+    """Exact Euclidean projection of every row onto the unit L1 ball (last dim).
+
+    Michelot's (1986) fixed point instead of the sort of
+    :func:`~rgcrl_trl.attacks.perturbation.project_l1_ball`: ``theta`` is the mean excess
+    over 1 of the entries above the current ``theta``; the active set only shrinks, so it
+    stops after at most ``d`` passes (2-4 here) at the exact threshold. Same result up to
+    float rounding (``tests/test_attacks.py``), about 1.7x faster on ``(32768, 19)``.
+    """
+    a = x.abs()
+    s = a.sum(-1, keepdim=True)
+    theta = (s - 1) / a.shape[-1]
+    active = a > theta
+    for _ in range(a.shape[-1]):
+        theta = (torch.where(active, a, 0).sum(-1, keepdim=True) - 1) / \
+            active.sum(-1, keepdim=True).clamp_min(1)
+        now = a > theta
+        if torch.equal(now, active):
+            break
+        active = now
+    return torch.where(s > 1, (a - theta).clamp_min_(0).copysign_(x), x)
+
+
+def _matern52_posterior(x: list[torch.Tensor], y: torch.Tensor, xc: list[torch.Tensor],
+                        lengthscale: float, outputscale: float, noise: float):
+    """GP posterior mean and marginal variance at candidates, batch ``(N,)``, Matern-5/2.
+
+    ``x`` (probes, ``(N, n, d_k)``) and ``xc`` (candidates, ``(N, C, d_k)``, or a pair
+    ``(e, s)`` with ``s`` of shape ``(N, C, 1)`` for the candidates ``e * s``) come as blocks
+    of coordinates ``k`` whose concatenation is the GP input; ``y`` is ``(N, n)``. Squared
+    distances are summed block by block from ``|c|^2 + |x|^2 - 2 c.x`` (one batched product
+    per block), so the ``(N, C, D)`` candidate tensor is never concatenated nor rescaled.
+    Same numbers as gpytorch's exact posterior with a ``ScaleKernel(MaternKernel(nu=2.5))``
+    of fixed hyper-parameters (``tests/test_attacks.py``).
+    """
+    inv_l2 = 1.0 / lengthscale ** 2
+    xx = sum(torch.cdist(b, b).pow(2) for b in x) * inv_l2                     # (N, n, n)
+    cx = 0
+    for b, bc in zip(x, xc):       # a block is a tensor c, or (e, s) standing for c = e * s
+        e, s = bc if isinstance(bc, tuple) else (bc, None)
+        ex = e @ b.transpose(-1, -2)                                          # (N, C, n)
+        e2 = torch.linalg.vector_norm(e, dim=-1, keepdim=True).square_()      # (N, C, 1)
+        if s is not None:
+            ex, e2 = ex * s, e2 * s.square()
+        cx = cx + (e2 + b.square().sum(-1).unsqueeze(-2)).sub_(ex, alpha=2.0)
+    cx = (cx * inv_l2).clamp_min_(0)                                          # (N, C, n)
+
+    def matern(d2):
+        r = d2.sqrt().mul_(math.sqrt(5.0))
+        return (1.0 + r + r * r / 3.0) * torch.exp(-r) * outputscale
+
+    k_xx = matern(xx) + noise * torch.eye(xx.shape[-1], dtype=xx.dtype, device=xx.device)
+    chol = torch.linalg.cholesky(k_xx)                                        # (N, n, n)
+    k_cx = matern(cx)                                                         # (N, C, n)
+    w = torch.cholesky_solve(y.unsqueeze(-1), chol)                           # (N, n, 1)
+    mean = (k_cx @ w).squeeze(-1)
+    v = torch.linalg.solve_triangular(chol, k_cx.transpose(-1, -2), upper=False)  # (N, n, C)
+    var = outputscale - (v * v).sum(-2)
+    return mean, var
 
 
 class BlackBoxAttack(DeltaAttack):
@@ -137,10 +227,7 @@ class BlackBoxAttack(DeltaAttack):
         batch = torch.Size([n])
         likelihood = gpytorch.likelihoods.GaussianLikelihood(batch_shape=batch).to(dev)
         model = _BatchGP(None, None, likelihood, batch).to(dev)
-        if dim not in self._median_cache:
-            g = torch.Generator().manual_seed(dim)  # the heuristic is a constant of the domain
-            self._median_cache[dim] = _median_distance(dim, g)
-        model.covar_module.base_kernel.lengthscale = self.lengthscale * self._median_cache[dim]
+        model.covar_module.base_kernel.lengthscale = self.lengthscale * self._median(dim)
         model.covar_module.outputscale = 1.0
         likelihood.noise = self.noise
         return model, likelihood
@@ -178,6 +265,80 @@ class BlackBoxAttack(DeltaAttack):
 
     # ------------------------------------------------------------------ Algorithm 1
     def _search(self, flat, obs, clean_action, dims):
+        if self.fit_steps:
+            return self._search_gpytorch(flat, obs, clean_action, dims)
+        P, n, dev, g = self.perturbation, flat.shape[0], flat.device, self.generator
+        balls = [b for b in P.blocks(dims) if b.radius > 0]   # inactive blocks stay at 0
+        dim = sum(b.stop - b.start for b in balls)
+        rows = torch.arange(n, device=dev)
+
+        def query(z):  # z: per active ball, (N, d_b) in the unit ball
+            delta = P.zeros(n, dims, device=dev)
+            for b, zb in zip(balls, z):
+                delta[:, b.start:b.stop] = zb * b.radius
+            with torch.no_grad():
+                return self._f(flat, obs, delta, dims, clean_action), delta
+
+        def unit(shape):
+            return [_unit_l1_ball(shape, b.stop - b.start, g, dev) for b in balls]
+
+        probes = [unit((n,)) for _ in range(self.n_init)]
+        queried = [query(z) for z in probes]
+        values, deltas = [q[0] for q in queried], [q[1] for q in queried]
+        lengthscale = self.lengthscale * self._median(dim)
+        C = self.n_candidates
+        n_local = int(round(self.local_frac * C))
+        for _ in range(self.n_init, self.iterations):
+            Y = torch.stack(values, 1)                                  # (N, i)
+            mean, std = Y.mean(-1, keepdim=True), Y.std(-1, keepdim=True)
+            Yn = (Y - mean) / std.clamp_min(1e-9)
+            Yn = torch.where(std > 1e-9, Yn, torch.zeros_like(Yn))
+            X = [torch.stack([z[k] for z in probes], 1) for k in range(len(balls))]  # (N, i, d)
+            incumbent = Y.argmax(-1)
+            parts = []                         # candidate sets, each a list over balls (N, c, d)
+            if C - n_local:                    # uniform in the budget, kept as (e, s)
+                parts.append([_unit_l1_ball_parts((n, C - n_local), x.shape[-1], g, dev)
+                              for x in X])
+            if n_local:                        # around the incumbent, projected
+                local = []
+                for x in X:
+                    e, s = _unit_l1_ball_parts((n, n_local), x.shape[-1], g, dev)
+                    local.append(_project_unit_l1(torch.addcmul(
+                        x[rows, incumbent].unsqueeze(1), e, s.mul_(self.local_radius))))
+                parts.append(local)
+            with torch.no_grad():
+                ucb = []
+                for part in parts:
+                    mu, var = _matern52_posterior(X, Yn, part, lengthscale, 1.0, self.noise)
+                    ucb.append(mu + math.sqrt(self.beta) * var.clamp_min(0).sqrt())
+                pick = torch.cat(ucb, -1).argmax(-1)                    # Alg. 1 line 2
+            first = C - n_local if len(parts) > 1 else C
+
+            def chosen(c, i):
+                return c[0][rows, i] * c[1][rows, i] if isinstance(c, tuple) else c[rows, i]
+            z = [torch.where((pick < first).unsqueeze(-1),
+                             chosen(parts[0][k], pick.clamp_max(first - 1)),
+                             chosen(parts[-1][k], (pick - first).clamp_min(0)))
+                 for k in range(len(balls))]
+            probes.append(z)                                            # lines 3-4
+            f, delta = query(z)
+            values.append(f)
+            deltas.append(delta)
+        Y = torch.stack(values, 1)
+        self.last_history = Y.detach()
+        best_i = Y.argmax(-1)
+        self.last_f = Y[rows, best_i]
+        return torch.stack(deltas, 1)[rows, best_i]
+
+    def _median(self, dim: int) -> float:
+        if dim not in self._median_cache:
+            g = torch.Generator().manual_seed(dim)  # the heuristic is a constant of the domain
+            self._median_cache[dim] = _median_distance(dim, g)
+        return self._median_cache[dim]
+
+    def _search_gpytorch(self, flat, obs, clean_action, dims):
+        """The same search with gpytorch models whose hyper-parameters are fitted
+        (``fit_steps > 0``); candidates drawn in the budget's own units."""
         P, n, dev = self.perturbation, flat.shape[0], flat.device
         rvec = P.radius_vector(dims, dev)
         active = (rvec > 0).nonzero().squeeze(-1)

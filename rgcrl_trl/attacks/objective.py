@@ -21,7 +21,7 @@ from collections.abc import Mapping
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -53,6 +53,12 @@ class PolicyDivergence:
         self.action_key = unravel_key(action_key)
         self.exploration_type = exploration_type
         self.n_policy_calls = 0
+        # A plain TensorDictModule writing only the action is called on its tensors directly
+        # (same module forward, no tensordict built per call: the attacks call it J or I
+        # times per batch).
+        self._direct = (type(policy) is TensorDictModule and policy._kwargs is None
+                        and policy.method is None and not policy.method_kwargs
+                        and [unravel_key(k) for k in policy.out_keys] == [self.action_key])
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -64,6 +70,12 @@ class PolicyDivergence:
 
         Reads only the policy's in_keys; ``tensordict`` is not modified.
         """
+        if self._direct:
+            perturbed = perturbed or {}
+            inputs = [perturbed[k] if k in perturbed else tensordict.get(k) for k in self.in_keys]
+            self.n_policy_calls += 1
+            with set_exploration_type(self.exploration_type):
+                return self.policy.module(*inputs)
         td = tensordict.select(*self.in_keys, strict=True).copy()
         if perturbed:
             for key, value in perturbed.items():

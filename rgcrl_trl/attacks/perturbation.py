@@ -176,12 +176,22 @@ class PerturbationSet:
 
     def block_sum(self, x: torch.Tensor, dims: Sequence[int]) -> torch.Tensor:
         """Sum of ``x`` over each block: ``(N, size) -> (N, n_blocks)``."""
+        sizes = self._sizes(dims)
+        if len(set(sizes)) == 1:  # one key: equal blocks, one reduction over a view
+            return x.unflatten(-1, (len(sizes), sizes[0])).sum(-1)
         return torch.stack([x[..., b.start:b.stop].sum(-1) for b in self.blocks(dims)], -1)
 
     def block_expand(self, v: torch.Tensor, dims: Sequence[int]) -> torch.Tensor:
         """Repeat a per-block value over its coordinates: ``(N, n_blocks) -> (N, size)``."""
-        sizes = [b.stop - b.start for b in self.blocks(dims)]
+        sizes = self._sizes(dims)
+        if len(set(sizes)) == 1:
+            return v.unsqueeze(-1).expand(*v.shape, sizes[0]).flatten(-2)
         return torch.repeat_interleave(v, torch.tensor(sizes, device=v.device), dim=-1)
+
+    def _sizes(self, dims: Sequence[int]) -> list[int]:
+        if len(dims) != len(self.keys):
+            raise ValueError(f"got {len(dims)} feature sizes for keys {self.keys}")
+        return [int(d) for d in dims for _ in range(2)]  # [m_k1, a_k1, m_k2, a_k2, ...]
 
     # ------------------------------------------------------------------ geometry
     def norms(self, delta: torch.Tensor, dims: Sequence[int]) -> torch.Tensor:
