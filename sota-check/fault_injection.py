@@ -83,14 +83,16 @@ def main() -> int:
     rows, t_start = [], time.time()
     for i in range(args.kills + 1):
         resume = (run_dir / "state.pt").is_file()
+        start = _saved_steps(run_dir / "state.pt") if resume else 0  # what this round resumes from
         cmd = [*base, "logger.exp_name=run", *(["resume=true"] if resume else [])]
         kill_after = rng.uniform(args.min_s, args.max_s) if i < args.kills else None
         rc, lines = _run(cmd, out / f"round{i}.log", kill_after)
         reached = [int(m.group(1)) for _, text in lines for m in PROGRESS.finditer(text)]
         resumed = [(t, int(m.group(1))) for t, text in lines if (m := RESUMED.search(text))]
-        rows.append({"round": i, "resumed_from": resumed[0][1] if resumed else 0,
+        assert not resumed or resumed[0][1] == start, (resumed, start)
+        rows.append({"round": i, "resumed_from": start,
                      "resume_s": round(resumed[0][0], 1) if resumed else None,
-                     "reached": max(reached) if reached else 0, "rc": rc,
+                     "reached": max(reached + [start]), "rc": rc,
                      "killed_after_s": kill_after})
         if kill_after is None and rc != 0:
             print("\n".join(text for _, text in lines[-40:]))
@@ -112,7 +114,7 @@ def main() -> int:
         same = all(torch.equal(ref["loss"][k], ckpt["loss"][k]) for k in ref["loss"])
     kills = [r for r in rows if r["killed_after_s"] is not None]
     print("| round | killed after s | env steps reached | next resumed from | steps lost | "
-          "next start -> [resume] s |")
+          "next start -> [resume] s |")  # [resume] s: empty when the next round died first
     print("| --- | --- | --- | --- | --- | --- |")
     for r, nxt in zip(kills, rows[1:]):
         lost = r["reached"] - nxt["resumed_from"]
@@ -131,6 +133,11 @@ def main() -> int:
         fh.write(line)
     print(line)
     return 0 if ok else 1
+
+
+def _saved_steps(path: Path) -> int:
+    from rgcrl_trl.checkpointing import load_checkpoint
+    return int(load_checkpoint(path, kind="state")["trainer"]["state"]["collected_frames"])
 
 
 if __name__ == "__main__":
