@@ -227,3 +227,27 @@ def test_resume_after_a_kill_during_the_final_evaluation(tmp_path):
     assert got["counters"] == expected["counters"] == {"collected_frames": 200, "optim_steps": 12}
     for key in expected["loss"]:
         assert torch.equal(got["loss"][key], expected["loss"][key]), key
+
+
+@pytest.mark.parametrize("recipe", ["rgcrl", "sac_her", "rddpg_her"])
+def test_every_recipe_resumes_exactly(recipe, tmp_path):
+    """SIGTERM after the first state.pt, resume: same weights as the uninterrupted run (the
+    loss-side attacks' generators, lambda and the SAC temperature included)."""
+    args = [*TINY, "logger.backend=none", "logger.exp_name=run"]
+    load_recipe(recipe).main([*args, f"logger.out_dir={tmp_path / 'ref'}"])
+    env = {k: v for k, v in os.environ.items() if k != "WANDB_SERVICE"}
+    cmd = [sys.executable, str(ROOT / "recipes" / f"{recipe}.py"), *args,
+           f"logger.out_dir={tmp_path / 'cut'}"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, env=env)
+    _wait_for_new_state(tmp_path / "cut" / "run" / "state.pt", proc=proc)
+    proc.send_signal(signal.SIGTERM)
+    log = proc.communicate(timeout=120)[0]
+    assert proc.returncode == 3, log
+    done = subprocess.run([*cmd, "resume=true"], cwd=ROOT, capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    ref = load_checkpoint(tmp_path / "ref" / "run" / "checkpoint.pt")
+    got = load_checkpoint(tmp_path / "cut" / "run" / "checkpoint.pt")
+    assert got["counters"] == ref["counters"]
+    for key in ref["loss"]:
+        assert torch.equal(got["loss"][key], ref["loss"][key]), key
