@@ -23,7 +23,7 @@ from rgcrl_trl.attacks import make_attack
 from rgcrl_trl.config import ConfigError, load_config, validate
 from rgcrl_trl.objectives.rddpg import AdversarialObservations
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
-                                make_trainer, register_standard_hooks, setup_run, train, trainable)
+                                make_trainer, register_standard_hooks, setup_run, train, cli, trainable)
 from rgcrl_trl.training import SummedLossStepper
 
 CONFIG = Path(__file__).with_name("config_rddpg_her.yaml")
@@ -87,4 +87,4 @@ def main(overrides=None):
 
 
 if __name__ == "__main__":
-    sys.exit(0 if main(sys.argv[1:]).final_artifacts.completed else 3)
+    sys.exit(cli(main, sys.argv[1:]))

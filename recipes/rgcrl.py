@@ -21,7 +21,7 @@ from rgcrl_trl.config import load_config, validate_rgcrl
 from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
 from rgcrl_trl.training import LossSideAttack
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
-                                make_mixed_attack, make_trainer, register_standard_hooks, train,
+                                make_mixed_attack, make_trainer, register_standard_hooks, train, cli,
                                 setup_run, trainable)
 
 CONFIG = Path(__file__).with_name("config_rgcrl.yaml")
@@ -75,4 +75,4 @@ def main(overrides=None):
 
 
 if __name__ == "__main__":
-    sys.exit(0 if main(sys.argv[1:]).final_artifacts.completed else 3)
+    sys.exit(cli(main, sys.argv[1:]))

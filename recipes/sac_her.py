@@ -23,7 +23,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 from rgcrl_trl.config import ConfigError, load_config, validate
 from rgcrl_trl.models import make_actor_critic, make_sac_actor
 from rgcrl_trl.pipeline import (make_buffer, make_collector, make_envs, make_trainer,
-                                register_standard_hooks, setup_run, train, trainable)
+                                register_standard_hooks, setup_run, train, cli, trainable)
 from rgcrl_trl.training import SummedLossStepper
 
 CONFIG = Path(__file__).with_name("config_sac_her.yaml")
@@ -89,4 +89,4 @@ def main(overrides=None):
 
 
 if __name__ == "__main__":
-    sys.exit(0 if main(sys.argv[1:]).final_artifacts.completed else 3)
+    sys.exit(cli(main, sys.argv[1:]))

@@ -19,7 +19,8 @@ from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from rgcrl_trl.config import load_config, validate
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
-                                make_trainer, register_standard_hooks, setup_run, train, trainable)
+                                make_trainer, register_standard_hooks, setup_run, train, cli,
+                                trainable)
 
 CONFIG = Path(__file__).with_name("config_td3_her.yaml")
 
@@ -64,4 +65,4 @@ def main(overrides=None):
 
 
 if __name__ == "__main__":
-    sys.exit(0 if main(sys.argv[1:]).final_artifacts.completed else 3)
+    sys.exit(cli(main, sys.argv[1:]))

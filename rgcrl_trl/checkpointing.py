@@ -67,7 +67,8 @@ def load_checkpoint(path: str | Path, kind: str = "checkpoint") -> dict:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # pickle.UnpicklingError and friends
         raise ValueError(
-            f"refusing to load {str(path)!r}: it is not a plain-weights {kind} ({err})"
+            f"refusing to load {str(path)!r}: it is not a plain-weights {kind} "
+            f"({str(err).strip().splitlines()[0]})"
         ) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT \
             or ckpt.get("kind", "checkpoint") != kind:
@@ -162,7 +163,8 @@ class RunState(TrainerHookBase):
         state = load_checkpoint(self.path, kind="state") if state is None else state
         diff = config_differences(state["config"], self.config)
         if diff:
-            raise ValueError(f"cannot resume {str(self.path)!r} with a different config: "
+            from rgcrl_trl.config import ConfigError
+            raise ConfigError(f"cannot resume {str(self.path)!r} with a different config: "
                              f"{diff}; only {list(RESUMABLE_OVERRIDES)} may change")
         self.trainer.load_state_dict(state["trainer"])
         if self.trainer.collected_frames >= self.trainer.total_frames \

@@ -163,6 +163,19 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
     return evaluation
 
 
+def cli(main, argv) -> int:
+    """A recipe's ``__main__``: exit 0 when the run completed, 3 when a signal stopped it
+    (resume with ``resume=true``), 2 with a one-line ``error: ...`` for a bad config."""
+    import sys
+
+    try:
+        evaluation = main(argv)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0 if evaluation.final_artifacts.completed else 3
+
+
 def train(trainer) -> bool:
     """``trainer.train()``, stopping cleanly on SIGINT / SIGTERM: the current episode's
     learning steps finish, ``state.pt`` is written, and the run can be resumed. Returns
