@@ -144,9 +144,10 @@ class EvalSettings:
                 and result.get("budget_episodes") == (self.budget_episodes or self.episodes)
                 and result.get("seed") == self.seed(run)
                 and sorted(r["scale"] for r in result.get("attacked", []))
-                == sorted(self._scales()))
+                == sorted(self.scales()))
 
-    def _scales(self) -> list[float]:
+    def scales(self) -> list[float]:
+        """The attacked scales (none for a clean-only evaluation)."""
         return [] if self.attack in ("none", "clean") else list(self.budget_scales)
 
 
@@ -156,12 +157,12 @@ def _eval_command(run: Run, settings: EvalSettings) -> list[str]:
            "--attack", settings.attack, "--episodes", str(settings.episodes),
            "--seed", str(settings.seed(run)), "--threads", "1",
            "--json", str(run.eval_json(settings.attack).resolve())]
-    if settings._scales():
+    if settings.scales():
         cmd += ["--budget-scales", ",".join(f"{s:g}" for s in settings.budget_scales)]
     if settings.budget_episodes:
         cmd += ["--budget-episodes", str(settings.budget_episodes)]
     summary = _read_json(run.summary)
-    if settings._scales() and summary and "attack" not in summary.get("config", {}):
+    if settings.scales() and summary and "attack" not in summary.get("config", {}):
         # a checkpoint saved before the recipes had an `attack` section: the recipe's budget
         cmd += ["--attack-config", str(RECIPES / f"config_{run.method}.yaml")]
     return cmd
@@ -332,7 +333,7 @@ def collect(runs: Iterable[Run], attack: str = "mixed") -> dict:
     for run in runs:
         g = groups.setdefault((run.task, run.method), {
             "seeds": [], "clean": [], "success": [], "robustness": [], "budget": {},
-            "curves": {}, "attack_config": None, "episodes": []})
+            "curves": {}, "attack_config": None})
         summary = _read_json(run.summary)
         if summary.get("curve"):
             g["curves"][run.seed] = [(row["epoch"], row["eval/success_rate"])
@@ -342,7 +343,6 @@ def collect(runs: Iterable[Run], attack: str = "mixed") -> dict:
             continue
         g["seeds"].append(run.seed)
         g["clean"] += result["clean"]["successes"]
-        g["episodes"].append(result["clean"]["episodes"])
         nominal = _attacked_at(result, 1.0)
         if nominal is not None:
             g["success"] += nominal["successes"]
