@@ -1,6 +1,6 @@
 """Training-speed table of issue #7: every figure a ratio taken in one run, on one machine.
 
-    python benchmarks/bench_training.py            # full table (~15-25 min on a shared 2-core box)
+    python benchmarks/bench_training.py            # full table (~10 min on a shared 2-core box)
     python benchmarks/bench_training.py --short    # quick check (~3-5 min)
     python benchmarks/bench_training.py --only update her --json out.json
 
@@ -18,7 +18,9 @@ Sections (each prints one markdown table; ``--only`` picks some):
              settings, env steps/s of the training loop, CPU-seconds per env step, and the
              projected time of the paper's full PickAndPlace run (2e6 env steps, L = 50);
 ``memory``   peak resident memory of a process holding a full 1e6-transition PickAndPlace
-             HER buffer (one real episode's keys, replicated), in a subprocess.
+             HER buffer (one real episode's keys, replicated), in a subprocess;
+``compile``  (opt-in) ``torch.compile`` of the fused critic step: compile time, and its CPU
+             time against the same code run eagerly.
 
 Speeds are ratios against a baseline measured in the same run (the machine is shared; GUIDE
 Sec. 4). ``--threads`` (default 1) is torch's thread count everywhere. CPU seconds
@@ -262,6 +264,47 @@ def update_times(env, repeats: int, rate: float) -> list[dict]:
     return rows
 
 
+def compile_lever(env, repeats: int) -> dict:
+    """torch.compile of the fused critic loss (forward + backward, the most frequent part of
+    a learning step): compile time and CPU ms against the same code run eagerly."""
+    from torchrl.objectives import TD3Loss
+
+    from rgcrl_trl.models import make_actor_critic
+    from rgcrl_trl.objectives.fused import FusedTD3
+
+    torch.manual_seed(0)
+    actor, critic, normalizer = make_actor_critic(env)
+    normalizer.update(synthetic_batch(env, 1000, seed=1))
+    loss = TD3Loss(actor, critic, action_spec=env.full_action_spec["action"], num_qvalue_nets=2,
+                   loss_function="l2")
+    loss.make_value_estimator(gamma=0.98)
+    core, batch = FusedTD3(loss), synthetic_batch(env)
+    entries = {k: batch.get(k) for k in (core.obs_key, core.goal_key, core.action_key,
+                                         core.next_obs_key, core.next_goal_key, core.reward_key,
+                                         core.terminated_key)}
+
+    class _Batch(dict):   # what value_loss reads, as a plain mapping (no TensorDict in the graph)
+        get = dict.__getitem__
+
+    def critic_loss():
+        obs_n, goal_n = core.normalize(entries[core.obs_key], entries[core.goal_key])
+        return core.value_loss(_Batch(entries), obs_n, goal_n)[0]
+    compiled = torch.compile(critic_loss, dynamic=False)
+
+    def run(fn):
+        def go():
+            fn().backward()
+            for w, b, _ in core.critic:
+                w.grad = b.grad = None
+        return go
+    t0 = time.perf_counter()
+    run(compiled)()
+    compile_s = time.perf_counter() - t0
+    eager = statistics.median(timed(run(critic_loss), repeats, warmup=5)[1]) * 1e3
+    comp = statistics.median(timed(run(compiled), repeats, warmup=5)[1]) * 1e3
+    return {"compile_s": compile_s, "eager_ms": eager, "compiled_ms": comp}
+
+
 # --------------------------------------------------------------------------- HER sampling
 def her_times(fills, repeats: int) -> list[dict]:
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -484,13 +527,15 @@ def memory(task: str = "PickAndPlace", transitions: int = 10**6) -> dict:
 
 
 # --------------------------------------------------------------------------- main
-SECTIONS = ("sim", "matmul", "update", "her", "attacks", "loops", "memory")
+SECTIONS = ("sim", "matmul", "update", "her", "attacks", "loops", "memory", "compile")
+DEFAULT_SECTIONS = SECTIONS[:-1]   # compile: opt-in (minutes of compilation)
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--short", action="store_true", help="quick check: fewer steps and repeats")
-    p.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS))
+    p.add_argument("--only", nargs="+", choices=SECTIONS, default=list(DEFAULT_SECTIONS),
+                   help="sections to run (default: all but compile)")
     p.add_argument("--task", default="PickAndPlace", help="task of the loops and attacks")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", help="also write every row to this file")
@@ -530,6 +575,12 @@ def main(argv=None):
              "x torchrl TD3"],
             [[r["method"], r["variant"], r["ms"], r["wall_ms"], r["gflop"], r["floor_ms"], r["x_floor"],
               r["x_td3_torchrl"]] for r in rows]))
+    if "compile" in args.only:
+        r = res["compile"] = compile_lever(env, 20 if short else 100)
+        tables.append(md_table("torch.compile of the fused critic loss + backward (CPU ms)",
+                               ["compile s (wall)", "eager ms", "compiled ms", "compiled / eager"],
+                               [[r["compile_s"], r["eager_ms"], r["compiled_ms"],
+                                 r["compiled_ms"] / r["eager_ms"]]]))
     if "her" in args.only:
         rows = res["her"] = her_times((10**4, 10**5, 10**6), 50 if short else 300)
         tables.append(md_table("HER sample, batch 256, PickAndPlace dimensions",

@@ -15,12 +15,12 @@ The smoothing noise is drawn with ``torch.randn_like(action)`` before any other 
 ``TD3Loss.value_loss`` does, so under one seed both paths use the same noise and their losses
 and parameters agree up to float rounding (``tests/test_fused.py``).
 
-Why it is faster (one update, PickAndPlace, batch 256; ``benchmarks/bench_training.py``):
-the twin critics are one batched matrix product per layer (``baddbmm`` on the loss's
-stacked ``[2, out, in]`` weights) instead of a ``vmap`` over a TensorDict module; the inputs
-are normalised once per step and shared by every network; the TD3 actor loss evaluates only
-the first critic, which is the only one its gradient depends on (TorchRL evaluates both);
-and no TensorDict is built inside the step.
+Why it is faster (one update, PickAndPlace, batch 256, 1 thread: 10.3 -> 7.1 ms CPU, 6.5 ms
+with ``Adam(fused=True)``; ``docs/BENCHMARKS.md``): the twin critics are one batched matrix
+product per layer (``baddbmm`` on the loss's stacked ``[2, out, in]`` weights) instead of a
+``vmap`` over a TensorDict module; the inputs are normalised once per step and shared by
+every network; the TD3 actor loss evaluates only the first critic, which is the only one its
+gradient depends on (TorchRL evaluates both); and no TensorDict is built inside the step.
 
 What it does not do: it only knows the project's networks
 (:class:`~rgcrl_trl.models.GoalConditionedActorNet` /

@@ -245,7 +245,8 @@ def fused_actor_loss(core: FusedTD3, loss: RGCACLoss, batch: TensorDictBase, obs
     perturbed = batch.get(key, None)
     if perturbed is None:
         raise KeyError(f"RGCACLoss: the batch has no perturbed observation under {key!r}; run "
-                       f"a loss-side attack on the batch first (or set_keys(perturbed_observation=...))")
+                       f"a loss-side attack on the batch first "
+                       f"(or set_keys(perturbed_observation=...))")
     obs_p_n = core.normalize_obs(perturbed)
     both = core.pi(core.actor, core.scale, core.bias, torch.cat([obs_n, obs_p_n]),
                    torch.cat([goal_n, goal_n]))
