@@ -70,7 +70,7 @@ def main(overrides=None):
     optimizer = torch.optim.Adam([
         {"params": trainable(loss.actor_network_params), "lr": cfg.optim.lr_actor},
         {"params": trainable(loss.value_network_params), "lr": cfg.optim.lr_critic},
-    ])
+    ], fused=True)
     stepper = SummedLossStepper(optimizer)
 
     # 7. trainer and hooks (the attack runs on every sampled, relabelled batch)

@@ -54,10 +54,11 @@ def main(overrides=None):
     buffer = make_buffer(cfg, env)
 
     # 6. optimisers: critic, actor, dual variable; actor + lambda every policy_delay steps
-    optim_actor = torch.optim.Adam(trainable(loss.actor_network_params), lr=cfg.optim.lr_actor)
+    optim_actor = torch.optim.Adam(trainable(loss.actor_network_params), lr=cfg.optim.lr_actor,
+                                   fused=True)
     optim_critic = torch.optim.Adam(trainable(loss.qvalue_network_params),
-                                    lr=cfg.optim.lr_critic)
-    optim_lambda = torch.optim.Adam([loss.log_lambda], lr=cfg.rgcac.lr_lambda)
+                                    lr=cfg.optim.lr_critic, fused=True)
+    optim_lambda = torch.optim.Adam([loss.log_lambda], lr=cfg.rgcac.lr_lambda, fused=True)
     stepper = RGCACOptimizationStepper(optim_actor, optim_critic, optim_lambda,
                                        policy_update_delay=cfg.optim.policy_delay)
 

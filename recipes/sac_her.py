@@ -73,7 +73,7 @@ def main(overrides=None):
         {"params": trainable(loss.actor_network_params), "lr": cfg.optim.lr_actor},
         {"params": trainable(loss.qvalue_network_params), "lr": cfg.optim.lr_critic},
         {"params": [loss.log_alpha], "lr": cfg.sac.lr_alpha},
-    ])
+    ], fused=True)
     stepper = SummedLossStepper(optimizer)
 
     # 6. trainer and hooks

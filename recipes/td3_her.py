@@ -15,9 +15,9 @@ from pathlib import Path
 
 import torch
 from torchrl.objectives import SoftUpdate, TD3Loss
-from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from rgcrl_trl.config import load_config, validate
+from rgcrl_trl.objectives.fused import FusedTD3OptimizationStepper
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
                                 make_trainer, register_standard_hooks, setup_run, train, cli,
                                 trainable)
@@ -46,11 +46,12 @@ def main(overrides=None):
     buffer = make_buffer(cfg, env)
 
     # 5. optimisers: one per network; TD3's delayed actor update
-    optim_actor = torch.optim.Adam(trainable(loss.actor_network_params), lr=cfg.optim.lr_actor)
+    optim_actor = torch.optim.Adam(trainable(loss.actor_network_params), lr=cfg.optim.lr_actor,
+                                   fused=True)
     optim_critic = torch.optim.Adam(trainable(loss.qvalue_network_params),
-                                    lr=cfg.optim.lr_critic)
-    stepper = TD3OptimizationStepper(optim_actor, optim_critic,
-                                     policy_update_delay=cfg.optim.policy_delay)
+                                    lr=cfg.optim.lr_critic, fused=True)
+    stepper = FusedTD3OptimizationStepper(optim_actor, optim_critic,  # TD3Loss on weight tensors
+                                          policy_update_delay=cfg.optim.policy_delay)
 
     # 6. trainer and hooks
     trainer = make_trainer(cfg, collector, loss, stepper, logger)
