@@ -111,7 +111,8 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
     registered. Returns the :class:`EpochEvaluation`."""
     T = cfg.env.episode_steps
     extra_eval = attacked_eval(cfg, eval_env, cfg.attack) if cfg.eval.attacked else None
-    NonFiniteGuard(trainer.loss_module, find_optimizers(modules["stepper"]),
+    holders = [m for m in modules.values() if not isinstance(m, torch.nn.Module)]
+    NonFiniteGuard(trainer.loss_module, find_optimizers(*holders),
                    mode=cfg.optim.on_nonfinite).register(trainer)  # first: sees raw batches
     NormalizerHook(normalizer).register(trainer)
     EpisodeReplay(buffer).register(trainer)

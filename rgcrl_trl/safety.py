@@ -124,9 +124,11 @@ def _named_params(optimizer: torch.optim.Optimizer):
             yield f"group{i}.param{j} {tuple(p.shape)}", p
 
 
-def find_optimizers(stepper) -> dict[str, torch.optim.Optimizer]:
-    """The optimisers an optimisation stepper holds, by attribute name."""
-    found = {k: v for k, v in vars(stepper).items() if isinstance(v, torch.optim.Optimizer)}
+def find_optimizers(*holders) -> dict[str, torch.optim.Optimizer]:
+    """The optimisers that steppers / hooks hold, by attribute name."""
+    found = {k: v for h in holders for k, v in vars(h).items()
+             if isinstance(v, torch.optim.Optimizer)}
     if not found:
-        raise ValueError(f"{type(stepper).__name__} holds no torch.optim.Optimizer attribute")
+        raise ValueError(f"none of {[type(h).__name__ for h in holders]} holds a "
+                         "torch.optim.Optimizer attribute")
     return found

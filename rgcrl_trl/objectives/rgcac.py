@@ -42,6 +42,7 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import TD3Loss
+from torchrl.trainers import TrainerHookBase
 
 from .fused import FusedTD3, FusedTD3OptimizationStepper, Unsupported, _detached
 
@@ -167,6 +168,11 @@ class RGCACOptimizationStepper(FusedTD3OptimizationStepper):
     """Algorithm 2, lines 15-17: critic step every call; actor and lambda steps every
     ``policy_update_delay`` calls (the dual step reuses the f computed by the actor step).
 
+    The dual step (Eq. 26) is done here when ``optimizer_lambda`` is given; with
+    ``optimizer_lambda=None`` the stepper only keeps the actor step's f for a
+    :class:`DualVariableStep` Trainer hook (what the RGCRL recipe does). Both give the same
+    parameters (tested).
+
     ``fused`` (``"auto"`` by default) computes the same losses on the loss's weight tensors
     (:mod:`rgcrl_trl.objectives.fused`: batched twin critics, inputs normalised once, the
     clean and perturbed actor passes in one batch) when the loss's networks are the
@@ -174,7 +180,7 @@ class RGCACOptimizationStepper(FusedTD3OptimizationStepper):
     numbers up to float rounding (``tests/test_fused.py``).
     """
 
-    def __init__(self, optimizer_actor, optimizer_critic, optimizer_lambda, *,
+    def __init__(self, optimizer_actor, optimizer_critic, optimizer_lambda=None, *,
                  policy_update_delay: int = 2, zero_grad_set_to_none: bool = True,
                  fused="auto"):
         super().__init__(optimizer_actor, optimizer_critic,
@@ -182,13 +188,18 @@ class RGCACOptimizationStepper(FusedTD3OptimizationStepper):
                          zero_grad_set_to_none=zero_grad_set_to_none, fused=fused)
         self.optimizer_lambda = optimizer_lambda
         self._last_actor_metrics: dict = {}  # reported on critic-only steps (stable keys)
+        self.pending_f: torch.Tensor | None = None  # the last actor step's f, for the hook
 
     def state_dict(self) -> dict:
-        return {**super().state_dict(), "optimizer_lambda": self.optimizer_lambda.state_dict()}
+        sd = super().state_dict()
+        if self.optimizer_lambda is not None:
+            sd["optimizer_lambda"] = self.optimizer_lambda.state_dict()
+        return sd
 
     def load_state_dict(self, state_dict: dict) -> None:
         super().load_state_dict(state_dict)
-        self.optimizer_lambda.load_state_dict(state_dict["optimizer_lambda"])
+        if self.optimizer_lambda is not None:
+            self.optimizer_lambda.load_state_dict(state_dict["optimizer_lambda"])
 
     def core(self, loss) -> FusedTD3 | None:
         core = super().core(loss)
@@ -223,10 +234,14 @@ class RGCACOptimizationStepper(FusedTD3OptimizationStepper):
             actor_loss.backward()
             self.optimizer_actor.step()
             self.optimizer_actor.zero_grad(set_to_none=none)
-            lambda_loss, lambda_meta = loss.lambda_loss_from_f(actor_meta["f"])  # Eq. 26
-            lambda_loss.backward()
-            self.optimizer_lambda.step()
-            self.optimizer_lambda.zero_grad(set_to_none=none)
+            f = actor_meta["f"].detach()
+            lambda_loss, lambda_meta = loss.lambda_loss_from_f(f)  # Eq. 26
+            if self.optimizer_lambda is not None:
+                lambda_loss.backward()
+                self.optimizer_lambda.step()
+                self.optimizer_lambda.zero_grad(set_to_none=none)
+            else:
+                self.pending_f = f  # DualVariableStep steps lambda after this learning step
             self._last_actor_metrics = {
                 "loss_actor": actor_loss.detach(), "loss_lambda": lambda_loss.detach(),
                 "f_mean": lambda_meta["f_mean"],
@@ -256,3 +271,41 @@ def fused_actor_loss(core: FusedTD3, loss: RGCACLoss, batch: TensorDictBase, obs
     q_avg = q.mean(0)                                                      # Eq. 24
     loss_actor = (-q_avg + loss.lambda_ * f).mean()                        # -J_a, Eq. 25
     return loss_actor, {"f": f.detach(), "state_action_value_actor": q.detach()}
+
+
+class DualVariableStep(TrainerHookBase):
+    """Trainer hook: the dual step of Eq. 26 after each learning step that updated the actor.
+
+    Registered on ``post_optim``; reads the f of that actor step from the
+    :class:`RGCACOptimizationStepper` (built with ``optimizer_lambda=None``), minimises
+    ``log_lambda * (beta - mean f)`` with ``optimizer`` (lr ``l_lambda``), and does nothing
+    after critic-only steps. Its optimiser state is checkpointed with the trainer.
+    """
+
+    def __init__(self, loss: RGCACLoss, stepper: RGCACOptimizationStepper,
+                 optimizer: torch.optim.Optimizer, zero_grad_set_to_none: bool = True):
+        if stepper.optimizer_lambda is not None:
+            raise ValueError("the stepper already steps lambda (optimizer_lambda is set): "
+                             "build it with optimizer_lambda=None to use DualVariableStep")
+        self.loss, self.stepper, self.optimizer = loss, stepper, optimizer
+        self.zero_grad_set_to_none = zero_grad_set_to_none
+
+    def __call__(self) -> None:
+        f, self.stepper.pending_f = self.stepper.pending_f, None
+        if f is None:
+            return
+        lambda_loss, _ = self.loss.lambda_loss_from_f(f)  # Eq. 26
+        lambda_loss.backward()
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=self.zero_grad_set_to_none)
+
+    def state_dict(self) -> dict:
+        return {"optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.optimizer.load_state_dict(state_dict["optimizer"])
+
+    def register(self, trainer, name: str = "dual_variable_step"):
+        trainer.register_op("post_optim", self)
+        trainer.register_module(name, self)
+
