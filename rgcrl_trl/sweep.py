@@ -27,9 +27,9 @@ machine) each train and evaluation is a ``ray.remote`` task of one CPU; Ray is t
 extra ``pip install -e .[ray]``. On a cluster, ``--out`` must be on a file system every node
 sees, and every node needs this checkout at the same path.
 
-What it does not do: it does not resume a run that stopped half-way (such a run is trained
-again from scratch), and it does not guard against a second process training the same run
-at the same time.
+A run that stopped half-way (killed, or stopped by SIGINT/SIGTERM) and left a ``state.pt``
+is resumed (``resume=true``) rather than retrained. What it does not do: guard against a
+second process training the same run at the same time.
 """
 from __future__ import annotations
 
@@ -44,6 +44,8 @@ from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+
+from rgcrl_trl.checkpointing import STATE_FILE
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPES = ROOT / "recipes"
@@ -119,9 +121,11 @@ def _train_command(method: str, task: str, seed: int, out, overrides: Sequence[s
     The one place that says how a run is trained; ``overrides`` (``key=value``) come last.
     """
     run = Run(method, task, seed, Path(out))
+    # a killed or stopped run continues from its state.pt (rgcrl_trl.checkpointing)
+    resume = ["resume=true"] if (run.dir / STATE_FILE).is_file() else []
     return [sys.executable, str(recipe_path(method)), f"env.task={task}", f"env.seed={seed}",
             f"logger.out_dir={Path(out).resolve()}", f"logger.exp_name={run.name}",
-            "logger.progress_bar=false", "threads=1", *overrides]
+            "logger.progress_bar=false", "threads=1", *resume, *overrides]
 
 
 @dataclass(frozen=True)
@@ -219,7 +223,9 @@ def plan(runs: Iterable[Run], settings: EvalSettings, overrides: Sequence[str] =
         steps = []
         trained = is_trained(run)
         if not trained and train:
-            if run.dir.is_dir():
+            if (run.dir / STATE_FILE).is_file():
+                notes.append(f"{run.name}: unfinished, resuming from its {STATE_FILE}")
+            elif run.dir.is_dir():
                 notes.append(f"{run.name}: unfinished (no summary.json), training from scratch")
             steps.append(("train", _train_command(run.method, run.task, run.seed, run.out,
                                                   overrides), str(run.log("train"))))

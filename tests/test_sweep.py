@@ -70,6 +70,13 @@ def test_train_command_is_the_recipe_with_the_runs_keys():
         sweep._train_command("ppo", "Reach", 0, "out")
 
 
+def test_a_stopped_run_is_resumed_not_retrained(tmp_path):
+    assert "resume=true" not in sweep._train_command("rgcrl", "Push", 0, tmp_path)
+    (tmp_path / "rgcrl_Push_s0").mkdir()
+    (tmp_path / "rgcrl_Push_s0" / "state.pt").write_bytes(b"")
+    assert "resume=true" in sweep._train_command("rgcrl", "Push", 0, tmp_path)
+
+
 def test_overrides_are_checked():
     assert sweep.check_overrides(["collector.epochs=3"]) == ["collector.epochs=3"]
     with pytest.raises(ValueError, match="'env.seed=4' sets 'env.seed'"):
