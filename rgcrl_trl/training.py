@@ -87,7 +87,7 @@ class EpisodeReplay(ReplayBufferTrainer):
     def state_dict(self) -> dict[str, Any]:
         rb = self.replay_buffer
         n = len(rb._storage)
-        episodes = rb._storage._storage[:n] if n else None
+        episodes = rb._storage._storage[:n].clone() if n else None  # a view would save it all
         return {"len": n, "episodes": episodes.to_dict() if n else {},
                 "batch_size": list(episodes.batch_size) if n else [],
                 "names": list(episodes.names) if n else [],

@@ -267,3 +267,13 @@ def test_recipe_stops_on_a_nan_reward_before_any_parameter_moves(tmp_path, monke
                                    "logger.exp_name=run"])
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
     assert not (tmp_path / "run" / "summary.json").exists()
+
+
+def test_state_holds_only_the_filled_episodes(tmp_path):
+    """state.pt stores the 4 collected episodes, not the 20000 preallocated (a saved view would
+    write the whole storage: 130 MB on Reach)."""
+    load_recipe("td3_her").main([*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}",
+                                 "logger.exp_name=run", "checkpoint.keep_state=true"])
+    state = tmp_path / "run" / "state.pt"
+    assert load_checkpoint(state, kind="state")["trainer"]["replay_buffer"]["len"] == 4
+    assert state.stat().st_size < 10e6, state.stat().st_size
