@@ -40,6 +40,11 @@ def test_recipe_runs_and_writes_artifacts(recipe, tmp_path):
     assert cfg["env"]["task"] == "Reach"
     assert torch.equal(actor.state_dict()["module.mlp.0.weight"],
                        ckpt["loss"]["actor_network_params.module.mlp.0.weight"])
+    from rgcrl_trl.attacks.measure import load_policy as load_with_critic
+    _, critic, _ = load_with_critic(run / "checkpoint.pt")  # the critic attack's critic
+    key = "value_network_params" if recipe == "rddpg_her" else "qvalue_network_params"
+    w = ckpt["loss"][f"{key}.module.mlp.0.weight"]
+    assert torch.equal(critic.state_dict()["module.mlp.0.weight"], w if w.ndim == 2 else w[0])
 
 
 def test_sac_recipe_runs_and_its_stochastic_actor_reloads(tmp_path):

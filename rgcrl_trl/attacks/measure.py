@@ -36,7 +36,8 @@ __all__ = ["load_policy", "collect_states", "default_attacks", "measure_attacks"
 def load_policy(path: str):
     """Load ``(actor, critic, normalizer)`` from a recipe checkpoint (``weights_only=True``).
 
-    The critic is the first of the loss's twin critics, rebuilt from the loss state dict.
+    The critic is the first of the loss's twin critics (DDPG's only critic), rebuilt from the
+    loss state dict.
     """
     from rgcrl_trl.evaluate import load_policy as load_actor
     from rgcrl_trl.training import load_checkpoint
@@ -47,9 +48,12 @@ def load_policy(path: str):
     env = make_env(cfg["env"]["task"], max_episode_steps=cfg["env"]["episode_steps"])
     _, critic, _ = make_actor_critic(env)
     critic.module.__dict__["normalizer"] = normalizer  # share the loaded statistics
-    prefix = "qvalue_network_params."
     loss_state = load_checkpoint(path)["loss"]
+    prefix = "qvalue_network_params."  # TD3 / RGCAC / SAC: twin critics stacked on dim 0
     critic_state = {k[len(prefix):]: v[0] for k, v in loss_state.items() if k.startswith(prefix)}
+    if not critic_state:  # DDPG (RDDPG-HER): one critic
+        prefix = "value_network_params."
+        critic_state = {k[len(prefix):]: v for k, v in loss_state.items() if k.startswith(prefix)}
     critic.load_state_dict(critic_state)
     return actor, critic, normalizer
 
