@@ -90,7 +90,40 @@ def config_differences(saved: dict, current: dict) -> list[str]:
     """``key: saved -> current`` for every field that differs, except :data:`RESUMABLE_OVERRIDES`."""
     a, b = _flatten(saved), _flatten(current)
     return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b))
-            if k not in RESUMABLE_OVERRIDES and a.get(k) != b.get(k)]
+            if k not in RESUMABLE_OVERRIDES and not _same_value(k, a.get(k), b.get(k))]
+
+
+def _same_value(key: str, saved, current) -> bool:
+    # ``logger.out_dir`` may be given relative once and absolute the next time: the same
+    # directory is the same run
+    if key == "logger.out_dir" and isinstance(saved, str) and isinstance(current, str):
+        return Path(saved).resolve() == Path(current).resolve()
+    return saved == current
+
+
+def migrate_trainer_state(saved: dict, trainer: Trainer) -> dict:
+    """Bring a ``state.pt`` trainer section written by an older rgcrl-trl to today's layout.
+
+    Known change: before the dual step of Eq. 26 became the ``dual_variable_step`` Trainer
+    hook, its optimiser lived in the RGCAC stepper as ``optimizer_lambda``. Anything else
+    missing is reported by name rather than as a ``KeyError`` from inside torchrl.
+    """
+    saved = dict(saved)
+    # the keys Trainer.load_state_dict will read (without building a whole state dict)
+    current = {"collector", "loss_module", "state"} | \
+        {k for k in trainer._modules if k != "optimizer"}
+    stepper = saved.get("optimization_stepper")
+    if ("dual_variable_step" in current and "dual_variable_step" not in saved
+            and isinstance(stepper, dict) and "optimizer_lambda" in stepper):
+        stepper = dict(stepper)
+        saved["dual_variable_step"] = {"optimizer": stepper.pop("optimizer_lambda")}
+        saved["optimization_stepper"] = stepper
+    missing = sorted(set(current) - set(saved))
+    if missing:
+        raise ValueError(f"this state.pt has no saved state for {missing} (it was written by a "
+                         f"different version of rgcrl-trl or a different recipe); it cannot be "
+                         f"resumed with this code")
+    return saved
 
 
 def saved_wandb_id(run_dir: str | Path) -> str | None:
@@ -166,7 +199,7 @@ class RunState(TrainerHookBase):
             from rgcrl_trl.config import ConfigError
             raise ConfigError(f"cannot resume {str(self.path)!r} with a different config: "
                              f"{diff}; only {list(RESUMABLE_OVERRIDES)} may change")
-        self.trainer.load_state_dict(state["trainer"])
+        self.trainer.load_state_dict(migrate_trainer_state(state["trainer"], self.trainer))
         if self.trainer.collected_frames >= self.trainer.total_frames \
                 and (self.run_dir / CHECKPOINT_FILE).is_file():
             raise ValueError(

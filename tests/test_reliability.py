@@ -277,3 +277,30 @@ def test_state_holds_only_the_filled_episodes(tmp_path):
     state = tmp_path / "run" / "state.pt"
     assert load_checkpoint(state, kind="state")["trainer"]["replay_buffer"]["len"] == 4
     assert state.stat().st_size < 10e6, state.stat().st_size
+
+
+def test_old_state_layout_is_migrated_and_unknown_gaps_are_named():
+    from rgcrl_trl.checkpointing import migrate_trainer_state
+
+    trainer = SimpleNamespace(_modules={"optimization_stepper": None,
+                                        "dual_variable_step": None})
+    lam = {"state": {}, "param_groups": [{"lr": 1e-3}]}
+    # before the dual step was a Trainer hook its optimiser was the stepper's optimizer_lambda
+    old = {"collector": {}, "loss_module": {}, "state": {},
+           "optimization_stepper": {"update_counter": 7, "optimizer_lambda": lam}}
+    new = migrate_trainer_state(old, trainer)
+    assert new["dual_variable_step"] == {"optimizer": lam}
+    assert new["optimization_stepper"] == {"update_counter": 7}
+    assert "optimizer_lambda" in old["optimization_stepper"]  # the loaded dict is not mutated
+    trainer._modules["replay_buffer"] = None
+    with pytest.raises(ValueError, match=r"no saved state for \['replay_buffer'\]"):
+        migrate_trainer_state(old, trainer)
+
+
+def test_out_dir_given_relative_or_absolute_is_the_same_run(tmp_path, monkeypatch):
+    from rgcrl_trl.checkpointing import config_differences
+
+    monkeypatch.chdir(tmp_path)
+    saved = {"logger": {"out_dir": str(tmp_path / "runs")}, "optim": {"lr_actor": 1e-3}}
+    assert config_differences(saved, {"logger": {"out_dir": "runs"}, "optim": {"lr_actor": 1e-3}}) == []
+    assert config_differences(saved, {"logger": {"out_dir": "other"}, "optim": {"lr_actor": 1e-3}})
