@@ -321,7 +321,16 @@ def her_times(fills, repeats: int) -> list[dict]:
     buffer_type = type(make_her_replay_buffer(reward, episode_length=T,
                                               buffer_transitions=10 * T, batch_size=BATCH))
     if buffer_type is not TensorDictReplayBuffer:
-        variants["make_her_replay_buffer (two-step gather)"] = lambda: make_her_replay_buffer(
+        try:   # the two-step gather on TorchRL's one-tensor-per-key storage (before packing)
+            from rgcrl_trl.her import HERReplayBuffer
+            from rgcrl_trl.packed_storage import RowPackedTensorStorage  # noqa: F401
+            variants["two-step gather, one tensor per key"] = lambda: HERReplayBuffer(
+                storage=LazyTensorStorage(10**6 // T), sampler=RandomSampler(),
+                batch_size=BATCH, transform=HERTransform(reward, T))
+            name = "make_her_replay_buffer (two-step gather, row-packed storage)"
+        except ImportError:
+            name = "make_her_replay_buffer (two-step gather)"
+        variants[name] = lambda: make_her_replay_buffer(
             reward, episode_length=T, buffer_transitions=10**6, batch_size=BATCH)
     rows = []
     for fill in fills:

@@ -22,8 +22,10 @@ episodes and wraps around one whole episode at a time. Sampling ``B`` elements r
 It returns ``[B]`` transitions. As a plain Transform the cost is O(B * T) gathered by the
 storage plus O(B) here; :class:`HERReplayBuffer` (what :func:`make_her_replay_buffer` builds)
 skips the whole-episode gather and reads the two steps of each episode that relabelling
-needs, O(B), with the same draws and the same result. Neither depends on how full the
-buffer is. On ``extend`` (the inverse pass) it checks that
+needs, O(B), with the same draws and the same result; its storage,
+:class:`~rgcrl_trl.packed_storage.RowPackedTensorStorage`, keeps all keys of a step in one
+row, so each sampled step is one contiguous read (sampling time 1.04x from 1e4 to 1e6
+transitions, against 1.18x with one tensor per key; ``docs/BENCHMARKS.md``). On ``extend`` (the inverse pass) it checks that
 what is written really is whole episodes of length ``T``.
 
 What it does not do: variable-length episodes (an episode that ends before ``T`` steps is
@@ -47,6 +49,8 @@ import torch
 from tensordict import NestedKey, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs.transforms import Transform
+
+from rgcrl_trl.packed_storage import RowPackedTensorStorage
 
 STRATEGIES = ("future", "final", "episode")
 
@@ -134,19 +138,26 @@ class HERTransform(Transform):
         future_ag = episodes.get(self.next_achieved_goal_key)[rows, t_goal]
         return self._relabel(out, future_ag, relabel).reshape(*tensordict.shape[:-1])
 
-    def sample_from_storage(self, episodes: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
+    def sample_from_storage(self, episodes: TensorDictBase, index: torch.Tensor,
+                            packed: RowPackedTensorStorage | None = None) -> TensorDictBase:
         """``forward(episodes[index])`` without gathering whole episodes (the two-step gather).
 
         ``episodes`` is the ``[N, T]`` tensordict behind a storage, ``index`` the ``[B]``
         sampled episode indices. Reads only the transition step of each sampled episode and
         the next achieved goal at its goal step; the random draws, in the same order, and the
-        result are those of :meth:`forward` on ``episodes[index]``.
+        result are those of :meth:`forward` on ``episodes[index]``. With ``packed`` (the
+        :class:`~rgcrl_trl.packed_storage.RowPackedTensorStorage` holding ``episodes``) the
+        transition step is one row gather instead of one gather per key.
         """
         T = self.episode_length
         B = index.shape[0]
         t, t_goal, relabel = self._draw_steps(B, index.device)
         flat_t, flat_goal = index * T + t, index * T + t_goal
-        out = episodes.apply(lambda x: x.flatten(0, 1).index_select(0, flat_t), batch_size=[B])
+        if packed is not None:
+            out = packed.gather(flat_t)
+        else:
+            out = episodes.apply(lambda x: x.flatten(0, 1).index_select(0, flat_t),
+                                 batch_size=[B])
         future_ag = episodes.get(self.next_achieved_goal_key).flatten(0, 1).index_select(
             0, flat_goal)
         return self._relabel(out, future_ag, relabel)
@@ -192,7 +203,8 @@ class HERReplayBuffer(TensorDictReplayBuffer):
     :meth:`HERTransform.sample_from_storage` read the transition step and the goal step of
     each episode, instead of gathering ``B`` whole episodes of ``T`` steps and then picking
     from them. Same random draws in the same order, same batch (``tests/test_her.py``), about
-    ``T / 2`` times less data read. Any other set-up (several transforms, a sample unit,
+    ``T / 2`` times less data read. On a :class:`RowPackedTensorStorage` the transition step
+    is one row gather (all keys at once). Any other set-up (several transforms, a sample unit,
     pinned memory, generation tracking, a custom collate function) takes
     ``TensorDictReplayBuffer``'s own path.
     """
@@ -221,7 +233,9 @@ class HERReplayBuffer(TensorDictReplayBuffer):
                 raise RuntimeError(f"HERReplayBuffer: the sampler returned an index of type "
                                    f"{type(index).__name__}; expected a 1-D tensor")
             info["index"] = index
-            data = her.sample_from_storage(self._storage._storage, index)
+            storage = self._storage
+            packed = storage if getattr(storage, "packed", None) is not None else None
+            data = her.sample_from_storage(storage._storage, index, packed)
         return data, info
 
 
@@ -241,7 +255,6 @@ def make_her_replay_buffer(
     ``buffer_transitions`` counts transitions (Table I: 1e6); the storage holds
     ``buffer_transitions // episode_length`` episodes.
     """
-    from torchrl.data import LazyTensorStorage
     from torchrl.data.replay_buffers import RandomSampler
 
     n_episodes = buffer_transitions // episode_length
@@ -253,7 +266,7 @@ def make_her_replay_buffer(
     if not (isinstance(batch_size, int) and batch_size > 0):
         raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
     return HERReplayBuffer(
-        storage=LazyTensorStorage(n_episodes),
+        storage=RowPackedTensorStorage(n_episodes),   # all keys of a step in one row
         sampler=RandomSampler(),
         batch_size=batch_size,
         transform=HERTransform(reward_fn, episode_length, relabel_ratio=relabel_ratio,

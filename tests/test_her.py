@@ -155,6 +155,7 @@ def test_two_step_gather_equals_the_transform_path(strategy, n_episodes):
     for e in range(n_episodes):
         ref.extend(episode(e).unsqueeze(0))
     assert isinstance(fast, HERReplayBuffer) and fast._her() is not None
+    assert fast._storage.packed is not None   # the one-row-per-step gather is the one tested
     for seed in range(3):
         torch.manual_seed(seed)
         a = ref.sample()
@@ -176,3 +177,54 @@ def test_her_buffer_falls_back_with_other_transforms():
     s = rb.sample()
     assert "achieved_goal" not in s.keys()
     check_batch(s, "future", range(4))
+
+
+def _mixed_dtypes(e: int) -> TensorDict:
+    ep = episode(e)
+    ep["index"] = torch.arange(T) + 100 * e               # int64, no feature dim
+    ep["extra"] = torch.full((T, 2, 3), float(e), dtype=torch.float64)  # 2-D feature, 8 bytes
+    return ep
+
+
+def test_row_packed_storage_holds_what_was_written():
+    from torchrl.data import LazyTensorStorage
+
+    from rgcrl_trl.packed_storage import RowPackedTensorStorage
+
+    packed, plain = RowPackedTensorStorage(4), LazyTensorStorage(4)
+    data = torch.stack([_mixed_dtypes(e) for e in range(6)])      # [6, T]: wraps around
+    for storage in (packed, plain):
+        storage.set(torch.arange(3), data[:3])
+        storage.set(torch.tensor([3, 0, 1]), data[3:])
+    assert packed.packed is not None and packed.row_bytes % 8 == 0
+    a, b = packed._storage, plain._storage
+    assert a.batch_size == b.batch_size and a.names == b.names
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in b.keys(True, True):
+        assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, key
+        assert torch.equal(a[key], b[key]), key
+    flat = torch.tensor([0, T + 3, 3 * T + T - 1])
+    rows = packed.gather(flat)
+    for key in b.keys(True, True):
+        assert torch.equal(rows[key], b[key].flatten(0, 1)[flat]), key
+
+
+def test_row_packed_storage_falls_back_and_survives_a_state_dict_load():
+    from rgcrl_trl.packed_storage import RowPackedTensorStorage
+
+    plain_tensor = RowPackedTensorStorage(4)
+    plain_tensor.set(torch.arange(2), torch.ones(2, T))
+    assert plain_tensor.packed is None and torch.equal(plain_tensor[:2], torch.ones(2, T))
+    with pytest.raises(RuntimeError, match="not packed"):
+        plain_tensor.gather(torch.tensor([0]))
+    # torchrl's own state_dict into a fresh storage: plain tensors, the HER path falls back
+    rb = filled(3, capacity=5)
+    fresh = filled(0, capacity=5)
+    fresh._storage.load_state_dict(rb._storage.state_dict())
+    fresh._writer.load_state_dict(rb._writer.state_dict())
+    torch.manual_seed(0)
+    a = rb.sample()
+    torch.manual_seed(0)
+    b = fresh.sample()
+    for key in a.keys(True, True):
+        assert torch.equal(a[key], b[key]), key
