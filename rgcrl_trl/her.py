@@ -25,8 +25,8 @@ skips the whole-episode gather and reads the two steps of each episode that rela
 needs, O(B), with the same draws and the same result; its storage,
 :class:`~rgcrl_trl.packed_storage.RowPackedTensorStorage`, keeps all keys of a step in one
 row, so each sampled step is one contiguous read (sampling time 1.04x from 1e4 to 1e6
-transitions, against 1.18x with one tensor per key; ``docs/BENCHMARKS.md``). On ``extend`` (the inverse pass) it checks that
-what is written really is whole episodes of length ``T``.
+transitions, against 1.18x with one tensor per key; ``docs/BENCHMARKS.md``). On ``extend``
+(the inverse pass) it checks that what is written really is whole episodes of length ``T``.
 
 What it does not do: variable-length episodes (an episode that ends before ``T`` steps is
 refused; ``make_env``'s default fixed 50-step episodes never do), prioritised sampling, or
