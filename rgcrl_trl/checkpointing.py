@@ -134,6 +134,50 @@ def saved_wandb_id(run_dir: str | Path) -> str | None:
     return load_checkpoint(path, kind="state").get("wandb_id")
 
 
+LOCK_FILE = ".lock"
+_HELD_LOCKS: dict[Path, int] = {}   # run-dir lock file -> fd, for this process
+
+
+def lock_run_dir(run_dir: str | Path) -> None:
+    """Hold an exclusive lock on ``run_dir/.lock`` for this process, so that two processes
+    never train (and write ``state.pt`` of) the same run.
+
+    ``flock`` locks are released by the OS when the process ends, however it ends (SIGKILL
+    included), so a killed run never leaves a stale lock. Taking it again in the process that
+    holds it is a no-op; :func:`release_run_locks` gives it back. Raises ``ConfigError``
+    naming the pid that holds it. A no-op where ``fcntl`` does not exist (Windows).
+    """
+    from rgcrl_trl.config import ConfigError
+
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        return
+    path = (Path(run_dir) / LOCK_FILE).resolve()
+    if path in _HELD_LOCKS:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise ConfigError(f"{str(run_dir)!r} is being trained by another process (pid "
+                          f"{holder}); wait for it to end, or stop it (SIGTERM) and pass "
+                          f"resume=true") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    _HELD_LOCKS[path] = fd
+
+
+def release_run_locks() -> None:
+    """Give back every run-dir lock this process holds."""
+    while _HELD_LOCKS:
+        _, fd = _HELD_LOCKS.popitem()
+        os.close(fd)   # closing the descriptor releases its flock
+
+
 class RunState(TrainerHookBase):
     """Periodic and on-stop ``state.pt`` of a run, and its restoration (see the module doc).
 

@@ -12,7 +12,8 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.trainers import TargetNetUpdaterHook, Trainer
 
-from rgcrl_trl.checkpointing import CHECKPOINT_FILE, STATE_FILE, RunState, saved_wandb_id
+from rgcrl_trl.checkpointing import (CHECKPOINT_FILE, STATE_FILE, RunState, lock_run_dir,
+                                    release_run_locks, saved_wandb_id)
 from rgcrl_trl.config import ConfigError
 from rgcrl_trl.envs import goal_reward_fn, make_env
 from rgcrl_trl.evaluate import evaluate_policy
@@ -29,12 +30,13 @@ def setup_run(cfg, method: str):
 
     Refuses, before any work, to resume a run without ``state.pt`` and to start a fresh run
     over a directory that already holds one (``state.pt`` or ``checkpoint.pt``), so nothing
-    saved is overwritten."""
+    saved is overwritten, and a run that another process is training (``run_dir/.lock``)."""
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.env.seed)
     exp_name = cfg.logger.exp_name or f"{method}_{cfg.env.task}_s{cfg.env.seed}"
     run_dir = Path(cfg.logger.out_dir) / exp_name
     state, final = run_dir / STATE_FILE, run_dir / CHECKPOINT_FILE
+    lock_run_dir(run_dir)   # released by train(), or by the OS when this process ends
     if cfg.resume:
         if not state.is_file():
             done = " (the run completed: its checkpoint.pt is there)" if final.is_file() else ""
@@ -181,12 +183,15 @@ def train(trainer) -> bool:
     """``trainer.train()``, stopping cleanly on SIGINT / SIGTERM: the current episode's
     learning steps finish, ``state.pt`` is written, and the run can be resumed. Returns
     whether the run completed."""
-    if trainer.collected_frames >= trainer.total_frames:  # resumed after its last episode
-        trainer._shutdown_hook()  # final evaluation, checkpoint.pt, summary.json
-        return True
-    with trainer.stop_on_signal():
-        trainer.train()
-    return not trainer._stop_training
+    try:
+        if trainer.collected_frames >= trainer.total_frames:  # resumed after its last episode
+            trainer._shutdown_hook()  # final evaluation, checkpoint.pt, summary.json
+            return True
+        with trainer.stop_on_signal():
+            trainer.train()
+        return not trainer._stop_training
+    finally:
+        release_run_locks()
 
 
 def make_mixed_attack(cfg_attack, policy, *, seed: int | None = None, out_key=None):

@@ -304,3 +304,25 @@ def test_out_dir_given_relative_or_absolute_is_the_same_run(tmp_path, monkeypatc
     saved = {"logger": {"out_dir": str(tmp_path / "runs")}, "optim": {"lr_actor": 1e-3}}
     assert config_differences(saved, {"logger": {"out_dir": "runs"}, "optim": {"lr_actor": 1e-3}}) == []
     assert config_differences(saved, {"logger": {"out_dir": "other"}, "optim": {"lr_actor": 1e-3}})
+
+
+def test_a_run_trained_by_another_process_is_refused_until_it_dies(tmp_path):
+    from rgcrl_trl.checkpointing import lock_run_dir, release_run_locks
+
+    run = tmp_path / "run"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from rgcrl_trl.checkpointing import "
+         "lock_run_dir; lock_run_dir(sys.argv[1]); print('held', flush=True); time.sleep(60)",
+         str(run)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        recipe = load_recipe("td3_her")
+        with pytest.raises(ConfigError, match=rf"being trained by another process \(pid {holder.pid}\)"):
+            recipe.main([*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}",
+                         "logger.exp_name=run"])
+    finally:
+        holder.kill()   # SIGKILL: the OS drops its lock
+        holder.wait()
+    lock_run_dir(run)   # free now
+    lock_run_dir(run)   # and re-entrant in the process that holds it
+    release_run_locks()
