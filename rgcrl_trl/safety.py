@@ -4,7 +4,9 @@
   must be finite, else :class:`NonFiniteError` names the key, the episode and the env step;
 * every loss term (a forward hook on the loss module): ``loss_*`` must be finite;
 * every gradient (a step pre-hook on each optimiser): all gradients must be finite before
-  the optimiser moves the parameters.
+  the optimiser moves the parameters. The fused steppers compute their losses without the
+  loss module's forward, so there the loss hook does not run; they keep the step's losses
+  in ``last_losses``, and the gradient error names the non-finite ones.
 
 ``mode="raise"`` (default) raises :class:`NonFiniteError` naming the component (the loss
 term or the optimiser and its parameter) and the learning step. ``mode="skip"`` drops that
@@ -100,10 +102,19 @@ class NonFiniteGuard(TrainerHookBase):
                 return
             if self.mode == "raise":
                 raise NonFiniteError(f"non-finite gradient of {bad_param} in optimiser "
-                                     f"{opt_name!r}{self._where()}")
+                                     f"{opt_name!r}{self._where()}{self._bad_step_losses()}")
             self.skipped += 1
             optimizer.zero_grad(set_to_none=True)  # Adam skips parameters without gradients
         return check
+
+    def _bad_step_losses(self) -> str:
+        """The non-finite loss terms of the current step, from a stepper that computes its
+        losses without calling the loss module (``last_losses``: the fused steppers)."""
+        stepper = getattr(self.trainer, "optimization_stepper", None)
+        losses = getattr(stepper, "last_losses", None) or {}
+        bad = [f"{k}={float(v.flatten()[0])}" for k, v in losses.items()
+               if not torch.isfinite(v).all()]
+        return f"; non-finite loss terms of this step: {', '.join(bad)}" if bad else ""
 
     def state_dict(self) -> dict[str, Any]:
         return {"skipped": self.skipped}

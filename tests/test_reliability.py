@@ -253,17 +253,21 @@ def test_every_recipe_resumes_exactly(recipe, tmp_path):
         assert torch.equal(got["loss"][key], ref["loss"][key]), key
 
 
-def test_recipe_stops_on_a_nan_reward_before_any_parameter_moves(tmp_path, monkeypatch):
+@pytest.mark.parametrize("recipe", ["rgcrl", "td3_her"])
+def test_recipe_stops_on_a_nan_reward_before_any_parameter_moves(recipe, tmp_path, monkeypatch):
     """A NaN reinjected through the HER reward reaches the (fused) critic step: the run stops
-    at learning step 1 naming the optimiser and parameter, and writes no artifacts."""
+    at learning step 1 naming the optimiser, the parameter and the loss term, and writes no
+    artifacts."""
     import rgcrl_trl.envs as envs
 
     forward = envs.GoalReward.forward
     monkeypatch.setattr(envs.GoalReward, "forward",
                         lambda self, *a, **k: forward(self, *a, **k) * float("nan"))
     with pytest.raises(NonFiniteError, match=r"gradient of qvalue_network_params\..* in optimiser "
-                                             r"'optimizer_critic' at learning step 1 \(env step 50\)"):
-        load_recipe("rgcrl").main([*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}",
+                                             r"'optimizer_critic' at learning step 1 \(env step 50\)"
+                                             r"; non-finite loss terms of this step: "
+                                             r"loss_qvalue=nan$"):
+        load_recipe(recipe).main([*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}",
                                    "logger.exp_name=run"])
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
     assert not (tmp_path / "run" / "summary.json").exists()

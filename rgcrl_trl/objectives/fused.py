@@ -284,6 +284,9 @@ class FusedTD3OptimizationStepper(TD3OptimizationStepper):
         none = self.zero_grad_set_to_none
         obs_n, goal_n = core.inputs(sub_batch)
         q_loss, current, target = core.value_loss(sub_batch, obs_n, goal_n)      # Eq. 14
+        # the loss module's forward (and so NonFiniteGuard's loss hook) is not called on this
+        # path: the guard reads these to name a non-finite loss term in its gradient error
+        self.last_losses = {self.critic_loss_key: q_loss.detach()}
         q_loss.backward()
         _clip(trainer, list(self._params(self.optimizer_critic)))
         self.optimizer_critic.step()
@@ -291,6 +294,7 @@ class FusedTD3OptimizationStepper(TD3OptimizationStepper):
         actor_loss = q_loss.new_zeros(())
         if self._update_counter % self.policy_update_delay == 0:
             actor_loss = core.td3_actor_loss(obs_n, goal_n)
+            self.last_losses[self.actor_loss_key] = actor_loss.detach()
             actor_loss.backward()
             _clip(trainer, list(self._params(self.optimizer_actor)))
             self.optimizer_actor.step()

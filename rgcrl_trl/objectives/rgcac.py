@@ -222,6 +222,9 @@ class RGCACOptimizationStepper(FusedTD3OptimizationStepper):
         else:
             q_loss, q_meta = loss.value_loss(sub_batch)                      # Eq. 14
             pred_value = q_meta["pred_value"].mean()
+        # neither path calls the loss module's forward: NonFiniteGuard names a non-finite
+        # loss term from these
+        self.last_losses = {"loss_qvalue": q_loss.detach()}
         q_loss.backward()
         self.optimizer_critic.step()
         self.optimizer_critic.zero_grad(set_to_none=none)
@@ -231,6 +234,7 @@ class RGCACOptimizationStepper(FusedTD3OptimizationStepper):
                 actor_loss, actor_meta = fused_actor_loss(core, loss, sub_batch, obs_n, goal_n)
             else:
                 actor_loss, actor_meta = loss.actor_loss(sub_batch)       # Eq. 25
+            self.last_losses["loss_actor"] = actor_loss.detach()
             actor_loss.backward()
             self.optimizer_actor.step()
             self.optimizer_actor.zero_grad(set_to_none=none)
