@@ -57,23 +57,45 @@ def atomic_write_json(obj: Any, path: str | Path) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: str | Path, kind: str = "checkpoint") -> dict:
-    """Load a ``checkpoint.pt`` (or, ``kind="state"``, a ``state.pt``) with
-    ``weights_only=True``: never executes code from the file."""
+def load_checkpoint(path: str | Path, kind: str | None = "checkpoint") -> dict:
+    """Load a ``checkpoint.pt`` (or, ``kind="state"``, a ``state.pt``; ``kind=None``: either)
+    with ``weights_only=True``: never executes code from the file."""
     path = Path(path)
+    what = kind or "checkpoint"
     if not path.is_file():
-        raise FileNotFoundError(f"{kind} not found: {str(path)!r}")
+        raise FileNotFoundError(f"{what} not found: {str(path)!r}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # pickle.UnpicklingError and friends
         raise ValueError(
-            f"refusing to load {str(path)!r}: it is not a plain-weights {kind} "
+            f"refusing to load {str(path)!r}: it is not a plain-weights {what} "
             f"({str(err).strip().splitlines()[0]})"
         ) from None
+    kinds = ("checkpoint", "state") if kind is None else (kind,)
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT \
-            or ckpt.get("kind", "checkpoint") != kind:
-        raise ValueError(f"{str(path)!r} is not an rgcrl-trl {kind} (format {CHECKPOINT_FORMAT})")
+            or ckpt.get("kind", "checkpoint") not in kinds:
+        raise ValueError(f"{str(path)!r} is not an rgcrl-trl {' or '.join(kinds)} "
+                         f"(format {CHECKPOINT_FORMAT})")
     return ckpt
+
+
+def load_policy_weights(path: str | Path) -> dict:
+    """``{"config", "actor", "normalizer", "loss"}`` state dicts of a run's networks, from its
+    final ``checkpoint.pt`` or from the ``state.pt`` of a run in progress or stopped (the
+    networks as they are at that point: ``trainer.loss_module`` holds the actor's weights
+    under ``actor_network_params.``). Read with ``weights_only=True``."""
+    ckpt = load_checkpoint(path, kind=None)
+    if ckpt.get("kind") != "state":
+        return ckpt
+    trainer = ckpt["trainer"]
+    loss = trainer["loss_module"]
+    prefix = "actor_network_params."
+    actor = {k[len(prefix):]: v for k, v in loss.items() if k.startswith(prefix)}
+    if not actor:
+        raise ValueError(f"{str(path)!r}: its loss module holds no actor_network_params")
+    return {"config": ckpt["config"], "actor": actor,
+            "normalizer": trainer.get("normalizer", {}), "loss": loss,
+            "env_steps": int(trainer["state"]["collected_frames"])}
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:

@@ -13,6 +13,9 @@ attack of the zoo at several multiples of the budget), and the command line runs
     python -m rgcrl_trl.evaluate runs/td3_her_Reach_s0/checkpoint.pt --attack mixed \
         --budget-scales 0,0.5,1,2 --episodes 100 --json eval.json
 
+A run's ``state.pt`` (a run in progress or stopped, e.g. a long Push run) works in place of
+``checkpoint.pt``: its current networks are evaluated.
+
 The JSON holds the per-episode values, so that a sweep (:mod:`rgcrl_trl.sweep`) can pool
 mean +- std over seeds x episodes as Table II's stds read.
 
@@ -89,14 +92,15 @@ def evaluate_under_attack(env, policy, attack, episodes: int, max_steps: int = 5
 def load_policy(path, env=None):
     """Rebuild the deterministic actor of a recipe checkpoint: ``(actor, normalizer, config)``.
 
-    The checkpoint is read with ``weights_only=True``. ``env`` (for the specs) defaults to
-    ``make_env(config["env"]["task"])``.
+    ``path`` is a finished run's ``checkpoint.pt`` or the ``state.pt`` of a run in progress or
+    stopped (its current networks), read with ``weights_only=True``. ``env`` (for the specs)
+    defaults to ``make_env(config["env"]["task"])``.
     """
+    from rgcrl_trl.checkpointing import load_policy_weights
     from rgcrl_trl.envs import make_env
     from rgcrl_trl.models import make_actor_critic
-    from rgcrl_trl.training import load_checkpoint
 
-    ckpt = load_checkpoint(path)
+    ckpt = load_policy_weights(path)
     cfg = ckpt["config"]
     if env is None:
         env = make_env(cfg["env"]["task"], max_episode_steps=cfg["env"]["episode_steps"])
@@ -223,7 +227,7 @@ def evaluate_checkpoint(checkpoint, *, attack: str = "mixed", budget_scales=(1.0
     critic = None
     if attack == "critic":
         from rgcrl_trl.attacks.measure import load_policy as load_with_critic
-        from rgcrl_trl.training import load_checkpoint
+        from rgcrl_trl.checkpointing import load_policy_weights
 
         try:
             actor, critic, normalizer = load_with_critic(checkpoint)
@@ -231,7 +235,7 @@ def evaluate_checkpoint(checkpoint, *, attack: str = "mixed", budget_scales=(1.0
             first = str(err).strip().splitlines()[0]
             raise ValueError(f"attack 'critic' cannot rebuild the critic of {str(checkpoint)!r}:"
                              f" {first}") from None
-        cfg = load_checkpoint(checkpoint)["config"]
+        cfg = load_policy_weights(checkpoint)["config"]
     else:
         actor, normalizer, cfg = load_policy(checkpoint)
     task, steps = cfg["env"]["task"], cfg["env"]["episode_steps"]
@@ -325,7 +329,8 @@ def main(argv=None) -> dict:
         prog="python -m rgcrl_trl.evaluate",
         description="Table II's test protocol (Fig. 4) for a recipe checkpoint: clean success, "
                     "then success and robustness (Eq. 4) under an attack at each budget scale.")
-    parser.add_argument("checkpoint")
+    parser.add_argument("checkpoint", help="a run's checkpoint.pt, or the state.pt of a run in "
+                                           "progress or stopped (its current networks)")
     parser.add_argument("--attack", default="none",
                         help=f"one of {attack_names()} (default none: clean only); the budget "
                              f"is the checkpoint's own `attack` section")

@@ -171,3 +171,33 @@ def test_cli_missing_or_old_checkpoint_is_a_clear_error(checkpoint, tmp_path, ca
     result = main([str(old), "--attack", "random", "--episodes", "1", "--attack-config",
                    str(ROOT / "recipes" / "config_td3_her.yaml")])
     assert result["attack_source"].endswith("config_td3_her.yaml")
+
+
+def test_a_runs_state_pt_is_evaluated_like_its_checkpoint(tmp_path):
+    """A run in progress has only state.pt: load_policy rebuilds the same actor and normaliser
+    from it as from the checkpoint.pt the same run writes at its end."""
+    import sys
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_recipes import TINY, load_recipe
+
+    from rgcrl_trl.checkpointing import load_checkpoint, load_policy_weights
+    from rgcrl_trl.evaluate import load_policy
+
+    load_recipe("rgcrl").main([*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}",
+                               "logger.exp_name=run", "checkpoint.keep_state=true"])
+    run = tmp_path / "run"
+    a_ckpt, n_ckpt, cfg = load_policy(run / "checkpoint.pt")
+    a_state, n_state, cfg_state = load_policy(run / "state.pt")
+    assert cfg_state == cfg
+    for (k, v), (k2, v2) in zip(a_ckpt.state_dict().items(), a_state.state_dict().items()):
+        assert k == k2 and torch.equal(v, v2), k
+    for k, v in n_ckpt.state_dict().items():
+        assert torch.equal(v, n_state.state_dict()[k]), k
+    weights = load_policy_weights(run / "state.pt")
+    assert weights["env_steps"] == load_checkpoint(run / "state.pt", kind="state")["trainer"][
+        "state"]["collected_frames"] > 0
+    out = evaluate_checkpoint(run / "state.pt", attack="mixed", episodes=1)
+    assert out["task"] == "Reach" and len(out["attacked"]) == 1
+    with pytest.raises(ValueError, match="is not an rgcrl-trl checkpoint or state"):
+        torch.save({"format": CHECKPOINT_FORMAT, "kind": "other"}, tmp_path / "x.pt")
+        load_policy(tmp_path / "x.pt")

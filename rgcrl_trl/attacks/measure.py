@@ -34,13 +34,14 @@ __all__ = ["load_policy", "collect_states", "default_attacks", "measure_attacks"
 
 
 def load_policy(path: str):
-    """Load ``(actor, critic, normalizer)`` from a recipe checkpoint (``weights_only=True``).
+    """Load ``(actor, critic, normalizer)`` from a recipe checkpoint or a run's ``state.pt``
+    (``weights_only=True``).
 
     The critic is the first of the loss's twin critics (DDPG's only critic), rebuilt from the
     loss state dict.
     """
+    from rgcrl_trl.checkpointing import load_policy_weights
     from rgcrl_trl.evaluate import load_policy as load_actor
-    from rgcrl_trl.training import load_checkpoint
     from rgcrl_trl.envs import make_env
     from rgcrl_trl.models import make_actor_critic
 
@@ -48,7 +49,7 @@ def load_policy(path: str):
     env = make_env(cfg["env"]["task"], max_episode_steps=cfg["env"]["episode_steps"])
     _, critic, _ = make_actor_critic(env)
     critic.module.__dict__["normalizer"] = normalizer  # share the loaded statistics
-    loss_state = load_checkpoint(path)["loss"]
+    loss_state = load_policy_weights(path)["loss"]
     prefix = "qvalue_network_params."  # TD3 / RGCAC / SAC: twin critics stacked on dim 0
     critic_state = {k[len(prefix):]: v[0] for k, v in loss_state.items() if k.startswith(prefix)}
     if not critic_state:  # DDPG (RDDPG-HER): one critic
