@@ -193,12 +193,13 @@ def test_row_packed_storage_holds_what_was_written():
 
     packed, plain = RowPackedTensorStorage(4), LazyTensorStorage(4)
     data = torch.stack([_mixed_dtypes(e) for e in range(6)])      # [6, T]: wraps around
+    data.names = [None, "time"]                                   # as the collector writes
     for storage in (packed, plain):
         storage.set(torch.arange(3), data[:3])
         storage.set(torch.tensor([3, 0, 1]), data[3:])
     assert packed.packed is not None and packed.row_bytes % 8 == 0
     a, b = packed._storage, plain._storage
-    assert a.batch_size == b.batch_size and a.names == b.names
+    assert a.batch_size == b.batch_size and a.names == b.names == [None, "time"]
     assert set(a.keys(True, True)) == set(b.keys(True, True))
     for key in b.keys(True, True):
         assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, key
