@@ -2,7 +2,7 @@
 Push runs:
 
     python docs/curves/plot.py docs/curves/push.png Push \
-        td3_her=docs/curves/td3_her_Push_s0.json rgcrl=docs/curves/rgcrl_Push_s0_epochs1-11.json
+        td3_her=docs/curves/td3_her_Push_s0.json rgcrl=docs/curves/rgcrl_Push_s0.json
 
 Each ``method=file`` is a run's ``progress.json`` (or a copy); one seed per method.
 """
