@@ -409,6 +409,10 @@ def _label(method: str) -> str:
     return LABELS.get(method, method)
 
 
+def _seeds(n: int) -> str:
+    return f"{n} seed" if n == 1 else f"{n} seeds"
+
+
 def format_table2(rows: Sequence[dict], attack: str = "mixed") -> str:
     """Markdown: Table II's layout (measured, paper beside it), then the detail table."""
     tasks = list(dict.fromkeys(r["task"] for r in rows))
@@ -481,7 +485,7 @@ def plot_curves(groups: dict, path: Path) -> None:
                 m, s, _ = pooled(vals)
                 mean.append(m)
                 std.append(s)
-            line, = ax.plot(epochs, mean, label=f"{_label(method)} ({len(g['curves'])} seeds)")
+            line, = ax.plot(epochs, mean, label=f"{_label(method)} ({_seeds(len(g['curves']))})")
             ax.fill_between(epochs, [m - s for m, s in zip(mean, std)],
                             [m + s for m, s in zip(mean, std)], color=line.get_color(), alpha=0.2)
         ax.set(title=task, xlabel="epoch", ylabel="success rate (clean test)", ylim=(-0.05, 1.05))
