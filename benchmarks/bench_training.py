@@ -364,19 +364,22 @@ def her_times(fills, repeats: int) -> list[dict]:
 
 # --------------------------------------------------------------------------- attacks
 def attack_times(task: str, repeats: int, update_ms: float | None) -> list[dict]:
-    from rgcrl_trl.attacks import make_attack
     from rgcrl_trl.attacks.measure import collect_states
+    from rgcrl_trl.config import load_config
     from rgcrl_trl.envs import make_env
     from rgcrl_trl.models import make_actor_critic
+    from rgcrl_trl.pipeline import make_mixed_attack
 
     torch.manual_seed(0)
     env = make_env(task, seed=0)
     actor, _, normalizer = make_actor_critic(env)
     states = collect_states(env, actor, BATCH)
     normalizer.update(states)
-    budget = dict(delta_m=0.002, delta_a=0.002)   # the calibrated defaults (config)
-    wb = make_attack("whitebox", actor, seed=0, **budget)
-    bb = make_attack("blackbox", actor, seed=0, iterations=10, **budget)
+    cfg = load_config(ROOT / "recipes" / "config_rgcrl.yaml", []).attack   # the defaults
+    mixed = make_mixed_attack(cfg, actor, seed=0)
+    wb, bb = mixed.whitebox, mixed.blackbox
+    wb_name = f"white-box ({wb.step_rule}, J={wb.steps})"
+    bb_name = f"black-box (I={bb.iterations}, C={bb.n_candidates})"
     rows = []
     with torch.no_grad():
         fwd = statistics.median(timed(lambda: actor(states.copy()), 50)[1]) * 1e3
@@ -384,9 +387,10 @@ def attack_times(task: str, repeats: int, update_ms: float | None) -> list[dict]
         t_bb = statistics.median(timed(lambda: bb.perturb(states), max(2, repeats // 2))[1]) * 1e3
         f_wb = float(wb.divergence(states).mean())
         f_bb = float(bb.divergence(states).mean())
-    t_mix = 0.9 * t_wb + 0.1 * t_bb
-    for name, ms, f in (("white-box (J=10)", t_wb, f_wb), ("black-box (I=10, C=256)", t_bb, f_bb),
-                        ("mixed, expected (0.9 wb + 0.1 bb)", t_mix, 0.9 * f_wb + 0.1 * f_bb)):
+    t_mix = (1 - mixed.omega) * t_wb + mixed.omega * t_bb
+    for name, ms, f in ((wb_name, t_wb, f_wb), (bb_name, t_bb, f_bb),
+                        (f"mixed, expected ({1 - mixed.omega:g} wb + {mixed.omega:g} bb)", t_mix,
+                         (1 - mixed.omega) * f_wb + mixed.omega * f_bb)):
         rows.append({"task": task, "attack": name, "ms": ms, "x_policy_fwd": ms / fwd,
                      "x_td3_update": (ms / update_ms) if update_ms else float("nan"),
                      "mean_f": f})

@@ -12,5 +12,6 @@ _base_: config_td3_her.yaml
 rddpg:
   adv_prob: 0.5            # share of each training batch whose observation is replaced by the attacked one (paper: not given)
   attack_steps: 5          # descent steps of the critic attack (paper: not given); 5 x 128 states ~ 1/4 the cost of 10 x 256
-  # The critic attack's step follows the `attack` section: step_rule (normalized: step_size of the
-  # budget per step; paper: plain gradient step with eta = 0.01, Table I's attacker learning rate).
+  attack_step_rule: normalized  # critic attack's step: "normalized" (attack.step_size of the budget per step) | "paper"
+                           # (plain gradient step with attack.eta = 0.01, Table I's attacker learning rate); kept
+                           # apart from attack.step_rule, whose default (the white-box's vertex rule) it does not offer

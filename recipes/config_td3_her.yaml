@@ -31,15 +31,18 @@ eval:
   attacked: true           # also evaluate under the mixed attack of the `attack` section
 attack:                    # the mixed attack (Eq. 3): every method is evaluated under it each epoch
                            # (eval_attacked/*); RGCRL also trains against it (loss side)
-  delta_m: 0.002           # L1 budget of ||Delta^m - 1||_1 (calibrated on TD3-HER Reach, docs/RESULTS.md)
-  delta_a: 0.002           # L1 budget of ||Delta^a||_1, raw observation units (calibrated likewise)
+  delta_m: 0.0016          # L1 budget of ||Delta^m - 1||_1: TD3-HER's Reach robustness under this mixed attack is ~0.095,
+                           # the paper's (recalibrated for the vertex white-box, docs/RESULTS.md; 0.002 with the old J=10 Lagrangian one)
+  delta_a: 0.0016          # L1 budget of ||Delta^a||_1, raw observation units (calibrated likewise)
   omega: 0.1               # Table I, probability of the black-box attack
-  whitebox_steps: 10       # J (paper: not given)
-  step_rule: normalized    # white-box step: "normalized" (Eq. 8's direction, rate step_size * budget / |grad|_1) | "paper" (literal Eq. 8 with eta)
+  whitebox_steps: 2        # J (paper: not given); with the vertex rule 2 steps reach 0.90-0.93 of the exact optimum (docs/attacks.md)
+  step_rule: frank_wolfe   # white-box step: "frank_wolfe" (vertex of each ball along grad f, best iterate kept; docs/attacks.md) |
+                           # "normalized" (Eq. 8's direction, rate step_size * budget / |grad|_1) | "paper" (literal Eq. 6-9 with eta, xi)
   step_size: 0.25          # fraction of each budget per white-box step (step_rule=normalized)
   eta: 0.01                # Table I, white-box learning rate on Delta (Eq. 8; step_rule=paper)
-  xi: 0.01                 # white-box dual learning rate (Eq. 9; paper: not given)
+  xi: 0.01                 # white-box dual learning rate (Eq. 9; step_rule=normalized|paper; paper: not given)
   blackbox_iterations: 10  # I of Algorithm 1 (paper: not given)
+  blackbox_candidates: 16  # UCB candidates per iteration, random vertices of the budget (paper: not given; docs/attacks.md)
   ucb_beta: 2.0            # UCB exploration weight (paper: not given)
 logger:
   backend: wandb           # "wandb" | "csv" | "none"

@@ -37,6 +37,9 @@ def validate_rddpg(cfg):
         raise ConfigError(f"rddpg.adv_prob={p!r} is invalid: must be in [0, 1]")
     if not (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1):
         raise ConfigError(f"rddpg.attack_steps={steps!r} is invalid: must be an int >= 1")
+    if cfg.rddpg.attack_step_rule not in ("normalized", "paper"):
+        raise ConfigError(f"rddpg.attack_step_rule={cfg.rddpg.attack_step_rule!r} is invalid: "
+                          f"must be 'normalized' or 'paper'")
     return cfg
 
 
@@ -59,7 +62,7 @@ def main(overrides=None):
     attack = make_attack("critic", actor, critic=critic, seed=cfg.env.seed,
                          delta_m=cfg.attack.delta_m, delta_a=cfg.attack.delta_a,
                          steps=cfg.rddpg.attack_steps, eta=cfg.attack.eta,
-                         step_rule=cfg.attack.step_rule, step_size=cfg.attack.step_size)
+                         step_rule=cfg.rddpg.attack_step_rule, step_size=cfg.attack.step_size)
     adversarial = AdversarialObservations(attack, cfg.rddpg.adv_prob, seed=cfg.env.seed)
 
     # 5. collector (one episode per batch), HER buffer of whole episodes

@@ -151,8 +151,12 @@ def validate_attack(section: DictConfig, name: str = "attack") -> DictConfig:
     for field in ("whitebox_steps", "blackbox_iterations"):
         v = section[field]
         _check(isinstance(v, int) and v >= 1, f"{name}.{field}", v, "must be an int >= 1")
-    _check(section.step_rule in ("normalized", "paper"), f"{name}.step_rule", section.step_rule,
-           "must be 'normalized' or 'paper'")
+    _check(section.step_rule in ("frank_wolfe", "normalized", "paper"), f"{name}.step_rule",
+           section.step_rule, "must be 'frank_wolfe', 'normalized' or 'paper'")
+    if "blackbox_candidates" in section:
+        v = section.blackbox_candidates
+        _check(isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+               f"{name}.blackbox_candidates", v, "must be an int >= 1")
     for field in ("eta", "xi", "ucb_beta", "step_size"):
         v = section[field]
         _check(v > 0, f"{name}.{field}", v, "must be > 0")

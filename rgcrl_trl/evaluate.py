@@ -180,7 +180,8 @@ def attack_from_config(name: str, policy, attack_cfg, *, scale: float = 1.0,
         return make_attack("critic", policy, seed=seed, critic=critic, **steps, **budget)
     if name == "blackbox" and "blackbox_iterations" in cfg:
         return make_attack("blackbox", policy, seed=seed, iterations=cfg["blackbox_iterations"],
-                           beta=cfg["ucb_beta"], **budget)
+                           beta=cfg["ucb_beta"],
+                           n_candidates=cfg.get("blackbox_candidates", 256), **budget)
     return make_attack(name, policy, seed=seed, **budget)
 
 

@@ -229,12 +229,13 @@ def test_whitebox_dual_rises_only_when_violated():
     actor, _ = small_policy()
     td = batch_td((16,))
     # big steps leave the ball: the duals must become positive
-    wb = WhiteBoxAttack(actor, 0.1, 0.1, seed=0, steps=5, step_size=2.0)
+    wb = WhiteBoxAttack(actor, 0.1, 0.1, seed=0, steps=5, step_size=2.0, step_rule="normalized")
     with torch.no_grad():
         wb.perturb(td)
     assert (wb.last_alpha > 0).all()
     # with projection after every step the constraint is never violated: duals stay ~0
-    wb = WhiteBoxAttack(actor, 0.1, 0.1, seed=0, steps=5, step_size=2.0, project_every_step=True)
+    wb = WhiteBoxAttack(actor, 0.1, 0.1, seed=0, steps=5, step_size=2.0, project_every_step=True,
+                        step_rule="normalized")
     with torch.no_grad():
         wb.perturb(td)
     assert (wb.last_alpha < 1e-6).all()   # (float rounding of the projected norm)
@@ -482,12 +483,13 @@ def test_factory_names_and_errors():
     with pytest.raises(ValueError, match="does not read"):
         make_attack("random", actor, keys="achieved_goal")
     assert sorted(ATTACKS) == sorted(
-        ["random", "gaussian", "whitebox", "blackbox", "mixed", "pgd", "critic"])
+        ["random", "gaussian", "whitebox", "blackbox", "mixed", "pgd", "critic", "vertex"])
     for name in ATTACKS:
         a = make_attack(name, actor, critic=critic, std=torch.ones(4), seed=0)
         assert type(a).__name__.lower().startswith(
             {"random": "random", "gaussian": "gaussian", "whitebox": "whitebox",
-             "blackbox": "blackbox", "mixed": "mixed", "pgd": "pgd", "critic": "critic"}[name])
+             "blackbox": "blackbox", "mixed": "mixed", "pgd": "pgd", "critic": "critic",
+             "vertex": "vertex"}[name])
     m = make_attack("mixed", actor, seed=0, delta_m=0.2, omega=0.3, whitebox=dict(steps=4),
                     blackbox=dict(iterations=5))
     assert m.omega == 0.3 and m.whitebox.steps == 4 and m.blackbox.iterations == 5
@@ -503,3 +505,118 @@ def test_pgd_reads_normalizer_std(reach):
     assert ((s_t - states["observation"]).abs() <= bound(0.1 * std)).all()
     assert math.isclose(float(((s_t - states["observation"]).abs() / std).max()), 0.1,
                         rel_tol=1e-3)
+
+
+# --------------------------------------------------------------------------- exact budgets, far inputs
+@settings(max_examples=40, deadline=None)
+@given(d=st.integers(1, 40), n=st.integers(1, 6), seed=st.integers(0, 10_000),
+       scale=st.sampled_from([1e2, 1e3, 1e4]), r=st.sampled_from([1e-3, 2e-3, 0.2, 1.0, 10.0]))
+def test_projection_holds_the_radius_for_far_away_inputs(d, n, seed, scale, r):
+    """float32 inputs far outside the ball: theta = (cumsum - r) / rho used to cancel r
+    (|x| ~ 100, r = 0.002 came out 0.7 % outside); the result must be inside to 1e-6."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, d, generator=g) * scale
+    w = project_l1_ball(x, r)
+    assert (w.abs().sum(-1) <= r * (1 + 1e-6)).all()
+    # still the projection: the float64 solution of the same problem, to float32 accuracy
+    w64 = project_l1_ball(x.double(), r)
+    torch.testing.assert_close(w.double(), w64, atol=1e-6 * r + 1e-9, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name,kwargs", [
+    ("whitebox", {}), ("whitebox", dict(step_rule="normalized", steps=3)),
+    ("whitebox", dict(step_rule="paper", eta=10.0, steps=3)),   # the issue's overshooting case
+    ("blackbox", FAST_BB), ("random", dict(n_samples=3)), ("gaussian", {}), ("vertex", {}),
+    ("critic", dict(steps=3, step_rule="paper", eta=10.0)),
+    ("mixed", dict(whitebox=dict(steps=2), blackbox=FAST_BB, omega=0.5, draw="sample"))])
+@pytest.mark.parametrize("obs_scale", [1.0, 1e3])
+@pytest.mark.parametrize("dm,da", [(0.002, 0.002), (0.2, 0.2), (0.0, 2.0)])
+def test_every_attack_holds_both_budgets_to_1e6_relative(name, kwargs, obs_scale, dm, da):
+    actor, critic = small_policy(6, 3, 2, hidden=8)
+    td = batch_td((32,), 6, 3)
+    td["observation"] = td["observation"] * obs_scale
+    attack = make_attack(name, actor, seed=0, critic=critic, delta_m=dm, delta_a=da, **kwargs)
+    with torch.no_grad():
+        attack.perturb(td)
+    P = attack.perturbation if name != "mixed" else attack.whitebox.perturbation
+    norms = P.norms(attack.last_delta, (6,))
+    assert (norms[:, 0] <= dm * (1 + 1e-6)).all(), float(norms[:, 0].max())
+    assert (norms[:, 1] <= da * (1 + 1e-6)).all(), float(norms[:, 1].max())
+
+
+# --------------------------------------------------------------------------- vertices
+def _linear_policy(obs_dim=5, goal_dim=2, act_dim=3, seed=0):
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        lin = nn.Linear(obs_dim + goal_dim, act_dim)
+
+    class _Lin(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = lin
+
+        def forward(self, obs, goal):
+            return self.lin(torch.cat([obs, goal], -1))
+    return TensorDictModule(_Lin(), ["observation", "desired_goal"], ["action"])
+
+
+def test_vertex_oracle_is_the_linear_maximiser_over_the_set():
+    """<g, oracle(g)> equals the max of <g, v> over every vertex (enumerated) and beats
+    every random feasible point."""
+    P = PerturbationSet(0.3, 0.05)
+    g = torch.randn(64, 10, generator=torch.Generator().manual_seed(0))
+    v = P.vertex_oracle(g, (5,))
+    assert P.is_feasible(v, (5,), rtol=0, atol=0).all()
+    verts = make_attack("vertex", _linear_policy(), delta_m=0.3, delta_a=0.05).vertices((5,))
+    assert verts.shape == (10 * 10, 10)
+    best = (g @ verts.T).max(-1).values
+    torch.testing.assert_close((g * v).sum(-1), best)
+    pts = P.sample((200, 64), (5,), generator=torch.Generator().manual_seed(1))
+    assert ((g * pts).sum(-1) <= best + 1e-6).all()
+
+
+def test_vertex_attack_is_the_exact_optimum_for_a_linear_policy():
+    """For a linear policy f is convex: the vertex enumeration is never beaten, by the
+    white-box (every rule), by random search or by the black-box, state by state."""
+    actor = _linear_policy()
+    td = batch_td((48,), 5, 2)
+    budget = dict(delta_m=0.2, delta_a=0.1)
+    ref = make_attack("vertex", actor, seed=0, **budget)
+    with torch.no_grad():
+        opt = ref.divergence(td)
+        torch.testing.assert_close(ref.last_f, opt)
+        for name, kw in (("whitebox", {}), ("whitebox", dict(step_rule="normalized")),
+                         ("random", dict(n_samples=200)), ("blackbox", FAST_BB)):
+            f = make_attack(name, actor, seed=1, **budget, **kw).divergence(td)
+            assert (f <= opt * (1 + 1e-5) + 1e-7).all(), name
+
+
+def test_frank_wolfe_steps_ascend_on_a_linear_policy_and_beat_the_lagrangian(reach):
+    """Each vertex step is an ascent for a convex f (J=3 >= J=1 per state); on a policy
+    network the vertex rule is stronger than ten Lagrangian steps, at a budget where the
+    network is close to linear."""
+    actor = _linear_policy()
+    td = batch_td((64,), 5, 2)
+    budget = dict(delta_m=0.2, delta_a=0.1)
+    with torch.no_grad():
+        f1 = make_attack("whitebox", actor, seed=3, steps=1, **budget).divergence(td)
+        f3 = make_attack("whitebox", actor, seed=3, steps=3, **budget).divergence(td)
+    assert (f3 >= f1 - 1e-7).all()
+    _, net, _, _, states = reach
+    budget = dict(delta_m=0.002, delta_a=0.002)
+    with torch.no_grad():
+        opt = make_attack("vertex", net, **budget).divergence(states).mean()
+        fw = make_attack("whitebox", net, seed=0, **budget).divergence(states).mean()
+        lag = make_attack("whitebox", net, seed=0, step_rule="normalized", steps=10,
+                          **budget).divergence(states).mean()
+    assert fw >= 0.85 * opt, float(fw / opt)         # measured: 0.90 (random Reach policy)
+    assert fw > 1.2 * lag, float(fw / lag)            # measured: ~1.4x
+
+
+def test_vertex_attack_refuses_a_blown_up_set():
+    actor = _linear_policy()
+    with pytest.raises(ValueError, match="max_vertices"):
+        make_attack("vertex", actor, delta_m=0.1, delta_a=0.1, max_vertices=10).perturb(
+            batch_td((2,), 5, 2))
+    with pytest.raises(ValueError, match="chunk"):
+        make_attack("vertex", actor, chunk=0)

@@ -4,6 +4,8 @@
   budgets of Eq. 5 and an exact L1-ball projection.
 * :mod:`.objective`: ``f`` of Eq. 4, ``||pi(s||g) - pi(s~||g)||_2``.
 * :mod:`.whitebox` (Eq. 5-9), :mod:`.blackbox` (Algorithm 1), :mod:`.mixed` (Eq. 3).
+* :mod:`.vertex`: every vertex of the budget, the exact optimum for a locally linear policy
+  (the reference of ``docs/attacks.md``).
 * zoo: :mod:`.noise` (uniform / Gaussian), :mod:`.pgd` (L-inf, normalised units),
   :mod:`.critic` (Pattanaik et al. 2018, for RDDPG-HER).
 * faces: every attack is a loss-side ``TensorDictModuleBase`` writing
@@ -22,6 +24,7 @@ from .objective import PolicyDivergence
 from .perturbation import PerturbationSet, project_l1_ball, sample_l1_ball
 from .pgd import PGDAttack
 from .transform import ObservationAttack
+from .vertex import VertexAttack
 from .whitebox import WhiteBoxAttack
 
 __all__ = [
@@ -37,6 +40,7 @@ __all__ = [
     "PerturbationSet",
     "PolicyDivergence",
     "RandomAttack",
+    "VertexAttack",
     "WhiteBoxAttack",
     "make_attack",
     "project_l1_ball",

@@ -52,6 +52,7 @@ import gpytorch
 import torch
 
 from .base import DeltaAttack
+from .perturbation import sample_l1_vertices
 
 __all__ = ["BlackBoxAttack"]
 
@@ -71,12 +72,30 @@ class _BatchGP(gpytorch.models.ExactGP):
                                                          self.covar_module(x))
 
 
-def _median_distance(d: int, generator: torch.Generator, n: int = 128) -> float:
-    """Median pairwise L2 distance of uniform draws in the unit-L1-ball product domain."""
+def _median_distance(d: int, generator: torch.Generator, n: int = 128,
+                     ball_dims: tuple[int, ...] | None = None, vertex_frac: float = 0.0
+                     ) -> float:
+    """Median pairwise L2 distance of draws from the candidate distribution.
+
+    ``ball_dims=None``: uniform draws in one unit L1 ball of dimension ``d`` (the domain of
+    the gpytorch path). Otherwise the product of unit balls of sizes ``ball_dims``, a share
+    ``vertex_frac`` of the draws at random vertices and the rest uniform inside (the
+    candidates of :meth:`BlackBoxAttack._search`).
+    """
     from .perturbation import sample_l1_ball
-    x = sample_l1_ball((n,), d, 1.0, generator=generator, dtype=torch.float64)
+    if ball_dims is None:
+        x = sample_l1_ball((n,), d, 1.0, generator=generator, dtype=torch.float64)
+    else:
+        n_v = int(round(vertex_frac * n))
+        x = torch.cat([torch.cat([sample_l1_vertices((n_v,), k, 1.0, generator=generator,
+                                                     dtype=torch.float64),
+                                  sample_l1_ball((n - n_v,), k, 1.0, generator=generator,
+                                                 dtype=torch.float64)], 0)
+                       for k in ball_dims], -1)
     dist = torch.cdist(x, x)
-    return float(dist[torch.triu_indices(n, n, 1).unbind()].median())
+    pairs = dist[torch.triu_indices(n, n, 1).unbind()]
+    pairs = pairs[pairs > 0]          # repeated vertices (tiny balls) are not a scale
+    return float(pairs.median()) if pairs.numel() else 1.0
 
 
 def _unit_l1_ball_parts(shape, d: int, generator: torch.Generator, device=None):
@@ -125,12 +144,28 @@ def _project_unit_l1(x: torch.Tensor) -> torch.Tensor:
     return torch.where(s > 1, (a - theta).clamp_min_(0).copysign_(x), x)
 
 
+def _pick(parts: list[list[torch.Tensor]], k: int, pick: torch.Tensor, rows: torch.Tensor
+          ) -> torch.Tensor:
+    """Block ``k`` of candidate ``pick[i]`` of state ``i``, the candidates being the parts
+    concatenated in order (a part is ``(c, d)`` shared or ``(N, c, d)`` per state)."""
+    out, start = None, 0
+    for part in parts:
+        c = part[k].shape[-2]
+        here = (pick >= start) & (pick < start + c)
+        i = (pick - start).clamp(0, c - 1)
+        val = part[k][i] if part[k].dim() == 2 else part[k][rows, i]
+        out = val if out is None else torch.where(here.unsqueeze(-1), val, out)
+        start += c
+    return out
+
+
 def _matern52_posterior(x: list[torch.Tensor], y: torch.Tensor, xc: list[torch.Tensor],
                         lengthscale: float, outputscale: float, noise: float):
     """GP posterior mean and marginal variance at candidates, batch ``(N,)``, Matern-5/2.
 
-    ``x`` (probes, ``(N, n, d_k)``) and ``xc`` (candidates, ``(N, C, d_k)``, or a pair
-    ``(e, s)`` with ``s`` of shape ``(N, C, 1)`` for the candidates ``e * s``) come as blocks
+    ``x`` (probes, ``(N, n, d_k)``) and ``xc`` (candidates, ``(N, C, d_k)``, ``(C, d_k)``
+    when every state shares them, or a pair ``(e, s)`` with ``s`` of shape ``(N, C, 1)`` for
+    the candidates ``e * s``) come as blocks
     of coordinates ``k`` whose concatenation is the GP input; ``y`` is ``(N, n)``. Squared
     distances are summed block by block from ``|c|^2 + |x|^2 - 2 c.x`` (one batched product
     per block), so the ``(N, C, D)`` candidate tensor is never concatenated nor rescaled.
@@ -142,8 +177,11 @@ def _matern52_posterior(x: list[torch.Tensor], y: torch.Tensor, xc: list[torch.T
     cx = 0
     for b, bc in zip(x, xc):       # a block is a tensor c, or (e, s) standing for c = e * s
         e, s = bc if isinstance(bc, tuple) else (bc, None)
-        ex = e @ b.transpose(-1, -2)                                          # (N, C, n)
-        e2 = torch.linalg.vector_norm(e, dim=-1, keepdim=True).square_()      # (N, C, 1)
+        if e.dim() == 2:           # (C, d_k): one candidate set shared by every state
+            ex = (b @ e.T).transpose(-1, -2)                                  # (N, C, n)
+        else:
+            ex = e @ b.transpose(-1, -2)                                      # (N, C, n)
+        e2 = torch.linalg.vector_norm(e, dim=-1, keepdim=True).square_()      # ([N,] C, 1)
         if s is not None:
             ex, e2 = ex * s, e2 * s.square()
         cx = cx + (e2 + b.square().sum(-1).unsqueeze(-2)).sub_(ex, alpha=2.0)
@@ -171,9 +209,12 @@ class BlackBoxAttack(DeltaAttack):
         iterations: ``I``, policy queries per state (default 10), ``>= n_init``.
         n_init: initial uniform probes (default 2).
         beta: UCB weight (default 2.0).
-        n_candidates: candidates per state and iteration (default 256).
+        n_candidates: candidates per state and iteration (default 16).
+        vertex_frac: share of the candidates that are random vertices of the set, shared
+            by every state (default 1.0).
         local_frac, local_radius: share and radius (fraction of the budget) of the
-            candidates drawn around the incumbent (defaults 0.5, 0.25).
+            candidates drawn around each state's incumbent (defaults 0.0, 0.25); the rest
+            are uniform in the budget, shared by every state.
         lengthscale: kernel lengthscale in units of the median pairwise distance (1.0).
         noise: GP noise variance on the standardised outputs (1e-3).
         fit_steps: Adam steps of marginal-likelihood fitting per iteration (0: none).
@@ -184,7 +225,8 @@ class BlackBoxAttack(DeltaAttack):
 
     def __init__(self, policy, delta_m: float = 0.05, delta_a: float = 0.01, *,
                  iterations: int = 10, n_init: int = 2, beta: float = 2.0,
-                 n_candidates: int = 256, local_frac: float = 0.5, local_radius: float = 0.25,
+                 n_candidates: int = 16, vertex_frac: float = 1.0, local_frac: float = 0.0,
+                 local_radius: float = 0.25,
                  lengthscale: float = 1.0, noise: float = 1e-3, fit_steps: int = 0, **kwargs):
         super().__init__(policy, delta_m, delta_a, **kwargs)
         if not (isinstance(n_init, int) and n_init >= 1):
@@ -193,8 +235,12 @@ class BlackBoxAttack(DeltaAttack):
             raise ValueError(f"iterations must be an int >= n_init={n_init}, got {iterations!r}")
         if not (isinstance(n_candidates, int) and n_candidates >= 1):
             raise ValueError(f"n_candidates must be an int >= 1, got {n_candidates!r}")
-        if not 0 <= local_frac <= 1:
-            raise ValueError(f"local_frac must be in [0, 1], got {local_frac!r}")
+        for name, v in (("vertex_frac", vertex_frac), ("local_frac", local_frac)):
+            if not 0 <= v <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {v!r}")
+        if vertex_frac + local_frac > 1:
+            raise ValueError(f"vertex_frac + local_frac must be <= 1, got "
+                             f"{vertex_frac!r} + {local_frac!r}")
         for name, v in (("beta", beta), ("local_radius", local_radius),
                         ("lengthscale", lengthscale), ("noise", noise)):
             if not (math.isfinite(float(v)) and float(v) >= 0):
@@ -204,9 +250,10 @@ class BlackBoxAttack(DeltaAttack):
                              f"{lengthscale!r}, {noise!r}")
         self.iterations, self.n_init, self.beta = iterations, n_init, float(beta)
         self.n_candidates, self.local_frac = n_candidates, float(local_frac)
+        self.vertex_frac = float(vertex_frac)
         self.local_radius, self.lengthscale = float(local_radius), float(lengthscale)
         self.noise, self.fit_steps = float(noise), int(fit_steps)
-        self._median_cache: dict[int, float] = {}
+        self._median_cache: dict[tuple, float] = {}
         self.last_f: torch.Tensor | None = None
         self.last_history: torch.Tensor | None = None
 
@@ -279,15 +326,24 @@ class BlackBoxAttack(DeltaAttack):
             with torch.no_grad():
                 return self._f(flat, obs, delta, dims, clean_action), delta
 
-        def unit(shape):
-            return [_unit_l1_ball(shape, b.stop - b.start, g, dev) for b in balls]
-
-        probes = [unit((n,)) for _ in range(self.n_init)]
-        queried = [query(z) for z in probes]
-        values, deltas = [q[0] for q in queried], [q[1] for q in queried]
-        lengthscale = self.lengthscale * self._median(dim)
         C = self.n_candidates
         n_local = int(round(self.local_frac * C))
+        n_vertex = min(int(round(self.vertex_frac * C)), C - n_local)
+        n_uniform = C - n_local - n_vertex
+        ball_dims = tuple(b.stop - b.start for b in balls)
+
+        def initial():  # a first probe per state, from the shared candidates' distribution
+            at_vertex = (torch.rand(n, 1, generator=g, device=g.device) * (n_vertex + n_uniform)
+                         < n_vertex).to(dev)
+            return [torch.where(at_vertex,
+                                sample_l1_vertices((n,), d, 1.0, generator=g, device=dev),
+                                _unit_l1_ball((n,), d, g, dev)) for d in ball_dims]
+
+        probes = [initial() for _ in range(self.n_init)]
+        queried = [query(z) for z in probes]
+        values, deltas = [q[0] for q in queried], [q[1] for q in queried]
+        share = n_vertex / max(n_vertex + n_uniform, 1)
+        lengthscale = self.lengthscale * self._median(dim, ball_dims, share)
         for _ in range(self.n_init, self.iterations):
             Y = torch.stack(values, 1)                                  # (N, i)
             mean, std = Y.mean(-1, keepdim=True), Y.std(-1, keepdim=True)
@@ -295,11 +351,13 @@ class BlackBoxAttack(DeltaAttack):
             Yn = torch.where(std > 1e-9, Yn, torch.zeros_like(Yn))
             X = [torch.stack([z[k] for z in probes], 1) for k in range(len(balls))]  # (N, i, d)
             incumbent = Y.argmax(-1)
-            parts = []                         # candidate sets, each a list over balls (N, c, d)
-            if C - n_local:                    # uniform in the budget, kept as (e, s)
-                parts.append([_unit_l1_ball_parts((n, C - n_local), x.shape[-1], g, dev)
-                              for x in X])
-            if n_local:                        # around the incumbent, projected
+            parts = []                         # candidate sets, each a list over balls
+            if n_vertex:                       # random vertices, (c, d) shared by all states
+                parts.append([sample_l1_vertices((n_vertex,), x.shape[-1], 1.0, generator=g,
+                                                 device=dev) for x in X])
+            if n_uniform:                      # uniform in the budget, shared by all states
+                parts.append([_unit_l1_ball((n_uniform,), x.shape[-1], g, dev) for x in X])
+            if n_local:                        # around each state's incumbent, projected
                 local = []
                 for x in X:
                     e, s = _unit_l1_ball_parts((n, n_local), x.shape[-1], g, dev)
@@ -310,16 +368,12 @@ class BlackBoxAttack(DeltaAttack):
                 ucb = []
                 for part in parts:
                     mu, var = _matern52_posterior(X, Yn, part, lengthscale, 1.0, self.noise)
-                    ucb.append(mu + math.sqrt(self.beta) * var.clamp_min(0).sqrt())
+                    u = mu + math.sqrt(self.beta) * var.clamp_min(0).sqrt()
+                    # a candidate already probed (posterior variance ~ the noise) would spend
+                    # a query on a known value: vertices are drawn with replacement
+                    ucb.append(torch.where(var > 2 * self.noise, u, torch.full_like(u, -1e9)))
                 pick = torch.cat(ucb, -1).argmax(-1)                    # Alg. 1 line 2
-            first = C - n_local if len(parts) > 1 else C
-
-            def chosen(c, i):
-                return c[0][rows, i] * c[1][rows, i] if isinstance(c, tuple) else c[rows, i]
-            z = [torch.where((pick < first).unsqueeze(-1),
-                             chosen(parts[0][k], pick.clamp_max(first - 1)),
-                             chosen(parts[-1][k], (pick - first).clamp_min(0)))
-                 for k in range(len(balls))]
+            z = [_pick(parts, k, pick, rows) for k in range(len(balls))]
             probes.append(z)                                            # lines 3-4
             f, delta = query(z)
             values.append(f)
@@ -330,11 +384,14 @@ class BlackBoxAttack(DeltaAttack):
         self.last_f = Y[rows, best_i]
         return torch.stack(deltas, 1)[rows, best_i]
 
-    def _median(self, dim: int) -> float:
-        if dim not in self._median_cache:
+    def _median(self, dim: int, ball_dims: tuple[int, ...] | None = None,
+                vertex_frac: float = 0.0) -> float:
+        key = (dim, ball_dims, vertex_frac)
+        if key not in self._median_cache:
             g = torch.Generator().manual_seed(dim)  # the heuristic is a constant of the domain
-            self._median_cache[dim] = _median_distance(dim, g)
-        return self._median_cache[dim]
+            self._median_cache[key] = _median_distance(dim, g, ball_dims=ball_dims,
+                                                       vertex_frac=vertex_frac)
+        return self._median_cache[key]
 
     def _search_gpytorch(self, flat, obs, clean_action, dims):
         """The same search with gpytorch models whose hyper-parameters are fitted

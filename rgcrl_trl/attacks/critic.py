@@ -27,9 +27,11 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 
 from .base import DeltaAttack
-from .whitebox import STEP_RULES
 
 __all__ = ["CriticAttack"]
+
+#: the white-box's gradient step rules (its vertex rule is not offered here)
+STEP_RULES = ("normalized", "paper")
 
 
 class CriticAttack(DeltaAttack):

@@ -27,6 +27,8 @@ class RandomAttack(DeltaAttack):
         policy, delta_m, delta_a: see :class:`~rgcrl_trl.attacks.base.DeltaAttack`.
         n_samples: number of uniform draws per state (default 1: plain noise).
         boundary: draw on the boundary of the balls instead of inside.
+        vertices: draw among the vertices of the balls (the whole budget on one coordinate
+            per ball): random vertex search, the gradient-free baseline of ``docs/attacks.md``.
 
     Example:
         >>> attack = RandomAttack(actor, delta_m=0.05, delta_a=0.01, seed=0)  # doctest: +SKIP
@@ -34,19 +36,20 @@ class RandomAttack(DeltaAttack):
     """
 
     def __init__(self, policy, delta_m: float = 0.05, delta_a: float = 0.01, *,
-                 n_samples: int = 1, boundary: bool = False, **kwargs):
+                 n_samples: int = 1, boundary: bool = False, vertices: bool = False,
+                 **kwargs):
         super().__init__(policy, delta_m, delta_a, **kwargs)
         if not (isinstance(n_samples, int) and n_samples >= 1):
             raise ValueError(f"n_samples must be an int >= 1, got {n_samples!r}")
         self.n_samples = n_samples
-        self.boundary = bool(boundary)
+        self.boundary, self.vertices = bool(boundary), bool(vertices)
         self.needs_clean_action = n_samples > 1
 
     def _search(self, flat, obs, clean_action, dims):
         n = flat.shape[0]
         P = self.perturbation
         draws = P.sample((self.n_samples, n), dims, generator=self.generator,
-                         boundary=self.boundary, device=flat.device)
+                         boundary=self.boundary, vertices=self.vertices, device=flat.device)
         if self.n_samples == 1:
             return draws[0]
         with torch.no_grad():

@@ -21,8 +21,9 @@ batched over any leading shape. :func:`sample_l1_ball` draws uniformly inside (o
 What this module does not do: it does not normalise observations (budgets are in the env's raw
 units, so they mean different things for position and velocity features), it does not touch
 the goal, and it does not clip the perturbed observation to the observation spec's box.
-Feasibility is exact up to float rounding (the projected L1 norm can exceed the radius by a
-few ulps).
+Feasibility is exact up to float rounding: the projection works in float64 and rescales
+into the ball, so the projected L1 norm exceeds the radius by at most a relative ~1e-7 (the
+cast back to float32), whatever the scale of the input (tested with far-away inputs).
 """
 from __future__ import annotations
 
@@ -33,7 +34,8 @@ from dataclasses import dataclass
 import torch
 from tensordict.utils import NestedKey, unravel_key
 
-__all__ = ["PerturbationSet", "Block", "project_l1_ball", "sample_l1_ball", "check_budget"]
+__all__ = ["PerturbationSet", "Block", "project_l1_ball", "sample_l1_ball", "sample_l1_vertices",
+           "check_budget"]
 
 
 def check_budget(name: str, value) -> float:
@@ -71,6 +73,12 @@ def project_l1_ball(x: torch.Tensor, radius: float | torch.Tensor) -> torch.Tens
 
 def _project_outside(x: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
     """Duchi et al. (2008), Fig. 1, for rows ``(M, d)`` with ``||x||_1 > radius``."""
+    # In float64, then scaled back inside: theta = (cumsum - r) / rho cancels r against the
+    # large magnitudes, so in float32 a far-away x (|x| ~ 100, r = 0.002) came out 0.7 %
+    # outside the ball. The final rescale makes ||w||_1 <= r up to one rounding of the cast.
+    dtype = x.dtype
+    x = x.to(torch.float64)
+    radius = radius.to(torch.float64)
     d = x.shape[-1]
     abs_x = x.abs()
     mu = abs_x.sort(dim=-1, descending=True).values
@@ -81,7 +89,12 @@ def _project_outside(x: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
     rho = torch.where(cond, ind, torch.zeros_like(ind)).amax(-1).clamp_min(1)
     theta = cssv.gather(-1, rho.long().unsqueeze(-1) - 1) / rho.unsqueeze(-1)
     w = torch.sign(x) * (abs_x - theta).clamp_min(0)
-    return torch.where((radius == 0).unsqueeze(-1), torch.zeros_like(x), w)
+    norm = w.abs().sum(-1, keepdim=True)
+    w = w * torch.where(norm > radius.unsqueeze(-1),
+                        radius.unsqueeze(-1) / norm.clamp_min(torch.finfo(torch.float64).tiny),
+                        torch.ones_like(norm))
+    w = torch.where((radius == 0).unsqueeze(-1), torch.zeros_like(x), w)
+    return w.to(dtype)
 
 
 def sample_l1_ball(shape: Sequence[int], d: int, radius: float | torch.Tensor, *,
@@ -102,6 +115,22 @@ def sample_l1_ball(shape: Sequence[int], d: int, radius: float | torch.Tensor, *
     signed = torch.where(u[..., d + 1:] < 0.5, -mag, mag)
     radius = torch.as_tensor(radius, dtype=dtype, device=gdev)
     out = signed * (radius.unsqueeze(-1) if radius.ndim else radius)
+    return out.to(device=device if device is not None else gdev)
+
+
+def sample_l1_vertices(shape: Sequence[int], d: int, radius: float | torch.Tensor, *,
+                       generator: torch.Generator | None = None, dtype=torch.float32,
+                       device=None) -> torch.Tensor:
+    """Draw ``(*shape, d)`` vertices ``+-radius e_i`` of an L1 ball, uniformly among the
+    ``2 d``: the whole budget on one random coordinate, with a random sign."""
+    shape = tuple(shape)
+    gdev = generator.device if generator is not None else device
+    u = torch.rand(*shape, 2, generator=generator, device=gdev, dtype=dtype)
+    i = (u[..., 0] * d).long().clamp_max_(d - 1)
+    sign = torch.where(u[..., 1] < 0.5, -1.0, 1.0).to(dtype)
+    radius = torch.as_tensor(radius, dtype=dtype, device=gdev)
+    out = torch.zeros(*shape, d, dtype=dtype, device=gdev)
+    out.scatter_(-1, i.unsqueeze(-1), (sign * radius).unsqueeze(-1).expand(*shape, 1))
     return out.to(device=device if device is not None else gdev)
 
 
@@ -212,11 +241,35 @@ class PerturbationSet:
         return torch.cat([project_l1_ball(delta[..., b.start:b.stop], b.radius)
                           for b in self.blocks(dims)], -1)
 
+    def vertex_oracle(self, grad: torch.Tensor, dims: Sequence[int]) -> torch.Tensor:
+        """``argmax_{delta in the set} <grad, delta>``, per sample: a vertex of every ball.
+
+        The linear maximiser over an L1 ball of radius ``r`` puts the whole budget on the
+        coordinate of largest ``|grad|``, with that coordinate's sign (Frank-Wolfe's linear
+        minimisation oracle, here maximising). ``grad`` has shape ``(N, size)``; ties go to
+        the first coordinate, a zero gradient to ``+r e_1``.
+        """
+        out = torch.zeros_like(grad)
+        for b in self.blocks(dims):
+            if b.radius == 0:
+                continue
+            g = grad[..., b.start:b.stop]
+            i = g.abs().argmax(-1, keepdim=True)
+            sign = torch.where(g.gather(-1, i) < 0, -1.0, 1.0).to(grad.dtype)
+            out[..., b.start:b.stop].scatter_(-1, i, sign * b.radius)
+        return out
+
     def sample(self, n: int | Sequence[int], dims: Sequence[int], *,
                generator: torch.Generator | None = None, boundary: bool = False,
-               device=None, dtype=torch.float32) -> torch.Tensor:
-        """Uniform draws inside (or on the boundary of) every ball, shape ``(*n, size)``."""
+               vertices: bool = False, device=None, dtype=torch.float32) -> torch.Tensor:
+        """Uniform draws inside (or on the boundary of, or among the vertices of) every
+        ball, shape ``(*n, size)``."""
         shape = (n,) if isinstance(n, int) else tuple(n)
+        if vertices:
+            return torch.cat([sample_l1_vertices(shape, b.stop - b.start, b.radius,
+                                                 generator=generator, dtype=dtype,
+                                                 device=device)
+                              for b in self.blocks(dims)], -1)
         return torch.cat([sample_l1_ball(shape, b.stop - b.start, b.radius, generator=generator,
                                          boundary=boundary, dtype=dtype, device=device)
                           for b in self.blocks(dims)], -1)

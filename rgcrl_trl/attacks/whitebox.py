@@ -1,13 +1,25 @@
-"""White-box attack with Lagrange duality (paper, Sec. III-A-2, Eq. 5-9).
+"""White-box attack (paper, Sec. III-A-2): Eq. 5 solved with the policy's gradient.
 
 Solves ``max_Delta f(Delta, s, g, pi)  s.t.  ||Delta - Delta_bar||_1 <= delta`` (Eq. 5) for
-every sample of a batch, with one dual variable per constraint (``alpha^m`` for the
-multiplicative ball, ``alpha^a`` for the additive one), by ``J`` simultaneous steps
+every sample of a batch. Three step rules, all ending feasible:
+
+* ``"frank_wolfe"`` [default]: vertex steps. The maximiser of a linear function over an L1
+  ball is a vertex (the whole budget on the coordinate of largest ``|grad|``), so each step
+  jumps to ``Delta_{j+1} = argmax_{v} <grad f(Delta_j), v>`` per ball (Frank-Wolfe's linear
+  oracle with a full step, :meth:`PerturbationSet.vertex_oracle`) and the best iterate is
+  returned. For a locally linear policy ``f`` is convex and every step is an ascent;
+  ``J = 2`` steps reach 0.90-0.93 of the exact vertex optimum on Reach and Push policies at
+  a quarter of the cost of ten Lagrangian steps, which reach 0.65-0.67
+  (``docs/attacks.md``, ``benchmarks/attack_frontier.py``).
+* ``"normalized"`` and ``"paper"``: the paper's Lagrangian method, with one dual variable
+  per constraint (``alpha^m`` for the multiplicative ball, ``alpha^a`` for the additive
+  one), by ``J`` simultaneous steps
 
     Delta_{j+1} = Delta_j + eta_j * grad_Delta L(Delta_j, alpha_j)          (Eq. 8, ascent)
     alpha_{j+1} = max(0, alpha_j - xi * grad_alpha L(Delta_j, alpha_j))     (Eq. 9, descent)
 
-then an exact projection onto the budget, so the result is always feasible.
+  then an exact projection onto the budget. ``"paper"`` is Eq. 6-9 literally (``eta``,
+  ``xi`` in raw units); ``"normalized"`` keeps Eq. 8's direction with a per-ball rate.
 
 Choices the paper leaves open (GUIDE Sec. 3; defaults in brackets):
 
@@ -17,9 +29,9 @@ Choices the paper leaves open (GUIDE Sec. 3; defaults in brackets):
   ``L = f - alpha (||Delta - Delta_bar||_1 - delta)``, so Eq. 9 reads
   ``alpha <- max(0, alpha + xi (||Delta - Delta_bar||_1 - delta))``: the dual *rises* while the
   constraint is violated and pulls ``Delta`` back (``-alpha sign(Delta - Delta_bar)``).
-* Start point [random, uniform inside the budget]: ``grad f`` is undefined at
+* Start point [random, uniform inside the budget], every rule: ``grad f`` is undefined at
   ``Delta = Delta_bar`` (``f`` is a norm that is 0 there). ``alpha_0 = 0``.
-* Step rule [``step_rule="normalized"``, ``step_size=0.25``]. Budgets are in raw units, so the
+* Lagrangian step rule (``step_rule="normalized"``, ``step_size=0.25``). Budgets are in raw units, so the
   magnitude of ``grad f`` depends on the task's units, on the block and on the policy's
   normaliser. Measured on Reach (random actor, normaliser fitted on its rollout, feature std
   0.01-0.03, ``delta = (0.05, 0.01)``): ``||grad_{Delta^a} f||_1 ~ 14`` and
@@ -38,8 +50,8 @@ Choices the paper leaves open (GUIDE Sec. 3; defaults in brackets):
   projection (set ``project_every_step=True`` for projected gradient ascent; with
   ``step_size=1.0`` it was 15-65% stronger on untrained policies, see ``docs/attacks.md``).
 
-What it does not do: no restarts, no line search, and it returns the last (projected)
-iterate, not the best one seen. Gradients are taken w.r.t. ``Delta`` only; the policy's
+What it does not do: no restarts and no line search; the Lagrangian rules return the last
+(projected) iterate, not the best one seen (the vertex rule returns the best). Gradients are taken w.r.t. ``Delta`` only; the policy's
 parameters and their ``.grad`` are never touched.
 """
 from __future__ import annotations
@@ -50,7 +62,7 @@ from .base import DeltaAttack
 
 __all__ = ["WhiteBoxAttack"]
 
-STEP_RULES = ("normalized", "paper")
+STEP_RULES = ("frank_wolfe", "normalized", "paper")
 
 
 class WhiteBoxAttack(DeltaAttack):
@@ -58,15 +70,16 @@ class WhiteBoxAttack(DeltaAttack):
 
     Args:
         policy, delta_m, delta_a: see :class:`~rgcrl_trl.attacks.base.DeltaAttack`.
-        steps: ``J`` (default 10).
+        steps: ``J`` (default 2).
         eta: ``eta`` of Eq. 8 for ``step_rule="paper"`` (default 0.01, Table I).
         xi: ``xi`` of Eq. 9 (default 0.01).
-        step_rule: ``"normalized"`` (default) or ``"paper"``.
+        step_rule: ``"frank_wolfe"`` (default), ``"normalized"`` or ``"paper"``.
         step_size: L1 length of a step as a fraction of the budget (``"normalized"`` only).
         project_every_step: project after every step (default False: only at the end).
         random_start: uniform start inside the budget (default True); else ``Delta_bar``.
 
-    After a call, ``last_alpha`` holds the final duals, shape ``(N, 2 * n_keys)``.
+    After a call, ``last_alpha`` holds the final duals, shape ``(N, 2 * n_keys)`` (``None``
+    for the vertex rule, which has no dual).
 
     Example:
         >>> attack = WhiteBoxAttack(actor, delta_m=0.05, delta_a=0.01, seed=0)  # doctest: +SKIP
@@ -75,8 +88,8 @@ class WhiteBoxAttack(DeltaAttack):
     """
 
     def __init__(self, policy, delta_m: float = 0.05, delta_a: float = 0.01, *,
-                 steps: int = 10, eta: float = 0.01, xi: float = 0.01,
-                 step_rule: str = "normalized", step_size: float = 0.25,
+                 steps: int = 2, eta: float = 0.01, xi: float = 0.01,
+                 step_rule: str = "frank_wolfe", step_size: float = 0.25,
                  project_every_step: bool = False, random_start: bool = True, **kwargs):
         super().__init__(policy, delta_m, delta_a, **kwargs)
         if not (isinstance(steps, int) and steps >= 0):
@@ -92,6 +105,8 @@ class WhiteBoxAttack(DeltaAttack):
         self.last_alpha: torch.Tensor | None = None
 
     def _search(self, flat, obs, clean_action, dims):
+        if self.step_rule == "frank_wolfe":
+            return self._search_frank_wolfe(flat, obs, clean_action, dims)
         P, n, dev = self.perturbation, flat.shape[0], flat.device
         radii = P.radii(dims, dev)                    # (n_blocks,)
         active = radii > 0
@@ -125,3 +140,31 @@ class WhiteBoxAttack(DeltaAttack):
                     delta = P.project(delta, dims)
         self.last_alpha = alpha
         return P.project(delta.detach(), dims)
+
+    def _search_frank_wolfe(self, flat, obs, clean_action, dims):
+        """Vertex steps: ``Delta_{j+1} = argmax_{v in vertices} <grad f(Delta_j), v>``.
+
+        The linear maximiser over an L1 ball is the vertex with the whole budget on the
+        coordinate of largest ``|grad|``, with its sign (Frank-Wolfe's linear oracle, taken
+        with a full step). For a convex ``f`` (Eq. 4 of a linear policy) every step is an
+        ascent, ``f(v) >= f(Delta_j) + <grad, v - Delta_j> >= f(Delta_j)``; on a network the
+        best iterate is kept. ``J`` gradients and one forward pass; always feasible.
+        """
+        P, n, dev = self.perturbation, flat.shape[0], flat.device
+        delta = (P.sample(n, dims, generator=self.generator, device=dev) if self.random_start
+                 else P.zeros(n, dims, device=dev))
+        best, best_f = delta, torch.full((n,), -1.0, device=dev)
+        for _ in range(self.steps):
+            d = delta.detach().requires_grad_(True)
+            f = self._f(flat, obs, d, dims, clean_action)
+            (grad_f,) = torch.autograd.grad(f.sum(), d)
+            with torch.no_grad():
+                better = f > best_f
+                best = torch.where(better.unsqueeze(-1), d, best)
+                best_f = torch.where(better, f, best_f)
+                delta = P.vertex_oracle(grad_f, dims)   # the linear oracle, per ball
+        with torch.no_grad():
+            f = self._f(flat, obs, delta, dims, clean_action)
+            best = torch.where((f > best_f).unsqueeze(-1), delta, best)
+        self.last_alpha = None
+        return P.project(best.detach(), dims)
