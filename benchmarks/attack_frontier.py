@@ -31,6 +31,7 @@ import json
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -38,8 +39,11 @@ from tensordict.nn import TensorDictModule
 from rgcrl_trl.attacks import make_attack
 from rgcrl_trl.attacks.measure import collect_states, load_policy
 from rgcrl_trl.attacks.vertex import VertexAttack
+from rgcrl_trl.config import load_config
 from rgcrl_trl.envs import make_env
 from rgcrl_trl.models import make_actor_critic
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def variants() -> dict[str, tuple[str, dict]]:
@@ -54,20 +58,20 @@ def variants() -> dict[str, tuple[str, dict]]:
     }
     for j in (1, 2, 3, 5):
         v[f"whitebox frank_wolfe J={j}"] = ("whitebox", dict(step_rule="frank_wolfe", steps=j))
+    for j, r in ((1, 2), (2, 2), (2, 3), (3, 2)):
+        v[f"whitebox frank_wolfe J={j}, {r} starts"] = (
+            "whitebox", dict(step_rule="frank_wolfe", steps=j, restarts=r))
     for n in (10, 40):
         v[f"random search n={n}"] = ("random", dict(n_samples=n))
     v["random vertex search n=10"] = ("random", dict(n_samples=10, vertices=True))
     v["blackbox I=10 C=256, old candidates (uniform + local)"] = (
         "blackbox", dict(iterations=10, n_candidates=256, vertex_frac=0.0, local_frac=0.5))
-    v["blackbox I=10 C=32, old candidates"] = (
-        "blackbox", dict(iterations=10, n_candidates=32, vertex_frac=0.0, local_frac=0.5))
     for c in (16, 32, 64):
-        v[f"blackbox I=10 C={c} (vertices)"] = ("blackbox", dict(iterations=10, n_candidates=c))
-    v["blackbox I=10 C=32, vertex 0.75, uniform 0.25"] = (
-        "blackbox", dict(iterations=10, n_candidates=32, vertex_frac=0.75))
-    v["blackbox I=10 C=32, vertices, lengthscale x0.5"] = (
-        "blackbox", dict(iterations=10, n_candidates=32, lengthscale=0.5))
-    v["blackbox I=5 C=32 (vertices)"] = ("blackbox", dict(iterations=5))
+        v[f"blackbox I=10 C={c}, vertex candidates"] = (
+            "blackbox", dict(iterations=10, n_candidates=c))
+    v["blackbox I=10 C=16, vertex candidates, UCB beta=32"] = (
+        "blackbox", dict(iterations=10, n_candidates=16, beta=32.0))
+    v["blackbox I=5 C=16, vertex candidates"] = ("blackbox", dict(iterations=5))
     return v
 
 
@@ -163,14 +167,17 @@ def main(argv=None) -> int:
                    help="comma-separated: random, clone (checkpoints: --checkpoint)")
     p.add_argument("--checkpoint", action="append", default=[],
                    help="a checkpoint.pt / state.pt, tested on --tasks' first task it matches")
-    p.add_argument("--delta-m", type=float, default=0.002)
-    p.add_argument("--delta-a", type=float, default=0.002)
+    p.add_argument("--delta-m", type=float, default=None, help="default: the config's")
+    p.add_argument("--delta-a", type=float, default=None, help="default: the config's")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
+    attack_cfg = load_config(ROOT / "recipes" / "config_rgcrl.yaml", []).attack
+    args.delta_m = attack_cfg.delta_m if args.delta_m is None else args.delta_m
+    args.delta_a = attack_cfg.delta_a if args.delta_a is None else args.delta_a
     budget = dict(delta_m=args.delta_m, delta_a=args.delta_a)
     results = []
     jobs = [(t, k) for t in args.tasks.split(",") for k in args.policies.split(",") if k]

@@ -31,11 +31,12 @@ eval:
   attacked: true           # also evaluate under the mixed attack of the `attack` section
 attack:                    # the mixed attack (Eq. 3): every method is evaluated under it each epoch
                            # (eval_attacked/*); RGCRL also trains against it (loss side)
-  delta_m: 0.0016          # L1 budget of ||Delta^m - 1||_1: TD3-HER's Reach robustness under this mixed attack is ~0.095,
+  delta_m: 0.0015          # L1 budget of ||Delta^m - 1||_1: TD3-HER's Reach robustness under this mixed attack is ~0.095,
                            # the paper's (recalibrated for the vertex white-box, docs/RESULTS.md; 0.002 with the old J=10 Lagrangian one)
-  delta_a: 0.0016          # L1 budget of ||Delta^a||_1, raw observation units (calibrated likewise)
+  delta_a: 0.0015          # L1 budget of ||Delta^a||_1, raw observation units (calibrated likewise)
   omega: 0.1               # Table I, probability of the black-box attack
-  whitebox_steps: 2        # J (paper: not given); with the vertex rule 2 steps reach 0.90-0.93 of the exact optimum (docs/attacks.md)
+  whitebox_steps: 1        # J (paper: not given); with the vertex rule and 2 starts, 1 step reaches 0.91-0.94 of the exact optimum (docs/attacks.md)
+  whitebox_restarts: 2     # independent random starts per state, the best kept (step_rule=frank_wolfe; paper: not given)
   step_rule: frank_wolfe   # white-box step: "frank_wolfe" (vertex of each ball along grad f, best iterate kept; docs/attacks.md) |
                            # "normalized" (Eq. 8's direction, rate step_size * budget / |grad|_1) | "paper" (literal Eq. 6-9 with eta, xi)
   step_size: 0.25          # fraction of each budget per white-box step (step_rule=normalized)

@@ -153,6 +153,10 @@ def validate_attack(section: DictConfig, name: str = "attack") -> DictConfig:
         _check(isinstance(v, int) and v >= 1, f"{name}.{field}", v, "must be an int >= 1")
     _check(section.step_rule in ("frank_wolfe", "normalized", "paper"), f"{name}.step_rule",
            section.step_rule, "must be 'frank_wolfe', 'normalized' or 'paper'")
+    if "whitebox_restarts" in section:
+        v = section.whitebox_restarts
+        _check(isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+               f"{name}.whitebox_restarts", v, "must be an int >= 1")
     if "blackbox_candidates" in section:
         v = section.blackbox_candidates
         _check(isinstance(v, int) and not isinstance(v, bool) and v >= 1,

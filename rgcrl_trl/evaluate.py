@@ -174,8 +174,8 @@ def attack_from_config(name: str, policy, attack_cfg, *, scale: float = 1.0,
     steps = {"steps": cfg["whitebox_steps"], "eta": cfg["eta"], "step_rule": cfg["step_rule"],
              "step_size": cfg["step_size"]} if "whitebox_steps" in cfg else {}
     if name == "whitebox":
-        return make_attack("whitebox", policy, seed=seed, xi=cfg.get("xi", 0.01), **steps,
-                           **budget)
+        return make_attack("whitebox", policy, seed=seed, xi=cfg.get("xi", 0.01),
+                           restarts=cfg.get("whitebox_restarts", 1), **steps, **budget)
     if name == "critic":
         return make_attack("critic", policy, seed=seed, critic=critic, **steps, **budget)
     if name == "blackbox" and "blackbox_iterations" in cfg:

@@ -203,7 +203,8 @@ def make_mixed_attack(cfg_attack, policy, *, seed: int | None = None, out_key=No
         "mixed", policy, seed=seed, delta_m=cfg_attack.delta_m, delta_a=cfg_attack.delta_a,
         omega=cfg_attack.omega,
         whitebox={"steps": cfg_attack.whitebox_steps, "eta": cfg_attack.eta, "xi": cfg_attack.xi,
-                  "step_rule": cfg_attack.step_rule, "step_size": cfg_attack.step_size},
+                  "step_rule": cfg_attack.step_rule, "step_size": cfg_attack.step_size,
+                  "restarts": cfg_attack.get("whitebox_restarts", 1)},
         blackbox={"iterations": cfg_attack.blackbox_iterations, "beta": cfg_attack.ucb_beta,
                   # sections saved before the field existed ran with the class default, 256
                   "n_candidates": cfg_attack.get("blackbox_candidates", 256)},

@@ -137,22 +137,39 @@ class EvalSettings:
     budget_scales: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0)
     budget_episodes: int | None = None
     eval_seed: int = DEFAULT_EVAL_SEED
+    #: "recipe": every model is tested under the ``attack`` section of its recipe's config as
+    #: it is now (one Table II attack for all, and an eval made under an older default is
+    #: redone); "checkpoint": under the section saved in the checkpoint.
+    attack_from: str = "recipe"
 
     def seed(self, run: Run) -> int:
         return self.eval_seed + run.seed
 
     def matches(self, result: dict, run: Run) -> bool:
         """True if ``result`` (an eval JSON) was made with these settings for ``run``."""
+        same_attack = (self.attack_from != "recipe" or not self.scales()
+                       or result.get("attack_config") == recipe_attack_section(run.method))
         return (result.get("attack") == self.attack
                 and result.get("episodes") == self.episodes
                 and result.get("budget_episodes") == (self.budget_episodes or self.episodes)
                 and result.get("seed") == self.seed(run)
                 and sorted(r["scale"] for r in result.get("attacked", []))
-                == sorted(self.scales()))
+                == sorted(self.scales())
+                and same_attack)
 
     def scales(self) -> list[float]:
         """The attacked scales (none for a clean-only evaluation)."""
         return [] if self.attack in ("none", "clean") else list(self.budget_scales)
+
+
+def recipe_attack_section(method: str) -> dict:
+    """The ``attack`` section of ``recipes/config_<method>.yaml`` as it is now, a plain dict."""
+    from omegaconf import OmegaConf
+
+    from rgcrl_trl.config import load_config
+
+    section = load_config(RECIPES / f"config_{method}.yaml", []).attack
+    return OmegaConf.to_container(section, resolve=True)
 
 
 def _eval_command(run: Run, settings: EvalSettings) -> list[str]:
@@ -166,8 +183,10 @@ def _eval_command(run: Run, settings: EvalSettings) -> list[str]:
     if settings.budget_episodes:
         cmd += ["--budget-episodes", str(settings.budget_episodes)]
     summary = _read_json(run.summary)
-    if settings.scales() and summary and "attack" not in summary.get("config", {}):
-        # a checkpoint saved before the recipes had an `attack` section: the recipe's budget
+    if settings.scales() and (settings.attack_from == "recipe" or (
+            summary and "attack" not in summary.get("config", {}))):
+        # the recipe's current attack (or: a checkpoint saved before the recipes had an
+        # `attack` section)
         cmd += ["--attack-config", str(RECIPES / f"config_{run.method}.yaml")]
     return cmd
 
@@ -619,6 +638,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="multiples of the budget tested (1 is always added: Table II)")
     p.add_argument("--budget-episodes", type=int, default=None,
                    help="test episodes at the scales other than 1 (default: --episodes)")
+    p.add_argument("--attack-from", choices=("recipe", "checkpoint"), default="recipe",
+                   help="test under the recipe's current `attack` section (default: one Table "
+                        "II attack for every model) or under the checkpoint's own")
     p.add_argument("--eval-seed", type=int, default=DEFAULT_EVAL_SEED,
                    help="the test env of training seed s is seeded eval-seed + s")
     p.add_argument("--workers", type=int, default=1, help="concurrent runs (local or Ray)")
@@ -667,7 +689,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     runs = [Run(m, t, s, out) for t in tasks for m in methods for s in seeds]
     settings = EvalSettings(args.attack, args.episodes, tuple(sorted(scales)),
-                            args.budget_episodes, args.eval_seed)
+                            args.budget_episodes, args.eval_seed, args.attack_from)
     status: dict[str, int] = {}
     if not args.only_report:
         jobs, notes = plan(runs, settings, overrides, train=not args.no_train)

@@ -620,3 +620,38 @@ def test_vertex_attack_refuses_a_blown_up_set():
             batch_td((2,), 5, 2))
     with pytest.raises(ValueError, match="chunk"):
         make_attack("vertex", actor, chunk=0)
+
+
+def test_frank_wolfe_restarts_keep_the_best_start_per_state(reach):
+    """R starts run as one batch of R * N rows and the best is kept per state: identical
+    starts give exactly the single-start result (rows are matched to their state), random
+    starts a stronger attack on average, always feasible."""
+    _, actor, _, _, states = reach
+    budget = dict(delta_m=0.002, delta_a=0.002)
+    with torch.no_grad():
+        same = [make_attack("whitebox", actor, steps=1, restarts=r, random_start=False,
+                            **budget) for r in (1, 3)]
+        torch.testing.assert_close(same[0].perturb(states)["observation"],
+                                   same[1].perturb(states)["observation"])
+        two = make_attack("whitebox", actor, seed=5, steps=1, restarts=2, **budget)
+        f2 = two.divergence(states)
+        f1 = make_attack("whitebox", actor, seed=5, steps=1, **budget).divergence(states)
+    assert two.perturbation.is_feasible(two.last_delta, (6,)).all()
+    assert f2.mean() > f1.mean()
+    with pytest.raises(ValueError, match="restarts"):
+        WhiteBoxAttack(actor, restarts=0)
+
+
+def test_critic_attack_vertex_rule_lowers_q_more_than_one_normalized_step():
+    actor, critic = small_policy()
+    td = batch_td((64,))
+    budget = dict(delta_m=0.2, delta_a=0.2)
+    fw = CriticAttack(actor, critic, seed=0, steps=2, step_rule="frank_wolfe", **budget)
+    nm = CriticAttack(actor, critic, seed=0, steps=1, step_rule="normalized", **budget)
+    with torch.no_grad():
+        s_fw, s_nm = fw.perturb(td)["observation"], nm.perturb(td)["observation"]
+    q0 = fw.q_value(td, {"observation": td["observation"]}, fw.perturbation.zeros(64, (4,)), (4,))
+    q_fw = fw.q_value(td, {"observation": td["observation"]}, fw.last_delta, (4,))
+    q_nm = nm.q_value(td, {"observation": td["observation"]}, nm.last_delta, (4,))
+    assert fw.perturbation.is_feasible(fw.last_delta, (4,)).all()
+    assert (q_fw <= q0 + 1e-6).all() and q_fw.mean() < q_nm.mean()

@@ -27,7 +27,7 @@ def fake_eval(run: Run, settings: EvalSettings, successes, robustness, budget=No
                          "delta_a": 0.002 * scale, "successes": s, "robustness_per_episode": r})
     result = {"attack": settings.attack, "episodes": settings.episodes,
               "budget_episodes": settings.budget_episodes or settings.episodes,
-              "seed": settings.seed(run), "attack_config": {"delta_m": 0.002, "delta_a": 0.002},
+              "seed": settings.seed(run), "attack_config": sweep.recipe_attack_section(run.method),
               "clean": {"episodes": len(successes), "successes": [1.0] * len(successes)},
               "attacked": attacked}
     run.dir.mkdir(parents=True, exist_ok=True)
@@ -139,8 +139,27 @@ def test_failed_training_skips_its_evaluation(tmp_path):
     assert len(calls) == 1
 
 
+def test_eval_uses_the_recipes_current_attack_and_redoes_a_stale_one(tmp_path):
+    """Default: every model is tested under its recipe's attack section as it is now, and an
+    eval JSON made under another (an older default) no longer counts as done."""
+    settings = EvalSettings(episodes=5, budget_scales=(0.0, 1.0), budget_episodes=2)
+    run = Run("td3_her", "Reach", 0, tmp_path)
+    fake_training(run)
+    cmd = sweep._eval_command(run, settings)
+    assert cmd[cmd.index("--attack-config") + 1].endswith("recipes/config_td3_her.yaml")
+    fake_eval(run, settings, [1.0], [0.1])
+    assert sweep.is_evaluated(run, settings)
+    stale = json.loads(run.eval_json("mixed").read_text())
+    stale["attack_config"] = {**stale["attack_config"], "delta_m": 0.002, "step_rule": "normalized"}
+    run.eval_json("mixed").write_text(json.dumps(stale))
+    assert not sweep.is_evaluated(run, settings)
+    assert sweep.is_evaluated(run, EvalSettings(episodes=5, budget_scales=(0.0, 1.0),
+                                                budget_episodes=2, attack_from="checkpoint"))
+
+
 def test_eval_command_falls_back_to_the_recipe_budget_for_old_checkpoints(tmp_path):
-    settings = EvalSettings(episodes=5, budget_scales=(0.0, 1.0, 2.0), budget_episodes=2)
+    settings = EvalSettings(episodes=5, budget_scales=(0.0, 1.0, 2.0), budget_episodes=2,
+                            attack_from="checkpoint")
     run = Run("sac_her", "Reach", 2, tmp_path)
     fake_training(run)
     cmd = sweep._eval_command(run, settings)
@@ -290,7 +309,8 @@ def test_tiny_real_sweep_trains_evaluates_reports_and_skips_on_rerun(tmp_path, m
     result = json.loads(run.eval_json("mixed").read_text())
     assert [r["scale"] for r in result["attacked"]] == [0.0, 1.0]
     assert result["attacked"][0]["robustness"] == 0.0
-    assert result["attack_source"] == "checkpoint"
+    assert result["attack_source"].endswith("recipes/config_td3_her.yaml")  # the recipe's now
+    assert result["attack_config"] == sweep.recipe_attack_section("td3_her")
     assert result["seed"] == sweep.DEFAULT_EVAL_SEED
     rows = list(csv.DictReader((tmp_path / "report" / "table2.csv").open()))
     assert len(rows) == 1 and rows[0]["episodes"] == "2" and rows[0]["seeds"] == "1"

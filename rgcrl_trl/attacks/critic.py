@@ -12,7 +12,8 @@ gradient-descent steps on ``Delta`` from ``Delta_bar`` (no random start by defau
 after every step. Step rule as in :mod:`.whitebox`: ``step_rule="paper"`` is a plain gradient
 step with learning rate ``eta = 0.01`` (Table I, "attacker's learning rate") in raw units;
 the default ``"normalized"`` moves ``step_size`` [0.25] of the budget (L1) per step along the
-gradient, independent of the units.
+gradient, independent of the units; ``"frank_wolfe"`` jumps to the vertex of each ball that
+lowers the linearised Q most and keeps the lowest iterate (as the white-box's vertex rule).
 
 What it does not do: Pattanaik et al. take one gradient direction and sample the step length
 (picking the one with the lowest Q); we iterate instead, and return the last iterate. The
@@ -30,8 +31,7 @@ from .base import DeltaAttack
 
 __all__ = ["CriticAttack"]
 
-#: the white-box's gradient step rules (its vertex rule is not offered here)
-STEP_RULES = ("normalized", "paper")
+STEP_RULES = ("frank_wolfe", "normalized", "paper")
 
 
 class CriticAttack(DeltaAttack):
@@ -77,6 +77,21 @@ class CriticAttack(DeltaAttack):
         rvec = P.radius_vector(dims, dev)
         delta = (P.sample(n, dims, generator=self.generator, device=dev) if self.random_start
                  else P.zeros(n, dims, device=dev))
+        if self.step_rule == "frank_wolfe":   # vertex steps down Q, the lowest iterate kept
+            best, best_q = delta, torch.full((n,), float("inf"), device=dev)
+            for _ in range(self.steps):
+                d = delta.detach().requires_grad_(True)
+                q = self.q_value(flat, obs, d, dims)
+                (grad,) = torch.autograd.grad(q.sum(), d)
+                with torch.no_grad():
+                    lower = q < best_q
+                    best = torch.where(lower.unsqueeze(-1), d, best)
+                    best_q = torch.where(lower, q, best_q)
+                    delta = P.vertex_oracle(-grad, dims)
+            with torch.no_grad():
+                q = self.q_value(flat, obs, delta, dims)
+                best = torch.where((q < best_q).unsqueeze(-1), delta, best)
+            return best.detach()
         for _ in range(self.steps):
             d = delta.detach().requires_grad_(True)
             (grad,) = torch.autograd.grad(self.q_value(flat, obs, d, dims).sum(), d)

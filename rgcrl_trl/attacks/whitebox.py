@@ -7,10 +7,12 @@ every sample of a batch. Three step rules, all ending feasible:
   ball is a vertex (the whole budget on the coordinate of largest ``|grad|``), so each step
   jumps to ``Delta_{j+1} = argmax_{v} <grad f(Delta_j), v>`` per ball (Frank-Wolfe's linear
   oracle with a full step, :meth:`PerturbationSet.vertex_oracle`) and the best iterate is
-  returned. For a locally linear policy ``f`` is convex and every step is an ascent;
-  ``J = 2`` steps reach 0.90-0.93 of the exact vertex optimum on Reach and Push policies at
-  a quarter of the cost of ten Lagrangian steps, which reach 0.65-0.67
-  (``docs/attacks.md``, ``benchmarks/attack_frontier.py``).
+  returned. For a locally linear policy ``f`` is convex and every step is an ascent.
+  ``restarts`` independent random starts per state run as one batch and the best is kept:
+  the recipes' ``J = 1`` step from 2 starts reaches 0.91-0.94 of the exact vertex optimum on
+  trained TD3-HER Reach policies and on cloned controllers, at about a quarter of the cost
+  of ten Lagrangian steps, which reach 0.5-0.8 (``docs/attacks.md``,
+  ``benchmarks/attack_frontier.py``).
 * ``"normalized"`` and ``"paper"``: the paper's Lagrangian method, with one dual variable
   per constraint (``alpha^m`` for the multiplicative ball, ``alpha^a`` for the additive
   one), by ``J`` simultaneous steps
@@ -77,6 +79,8 @@ class WhiteBoxAttack(DeltaAttack):
         step_size: L1 length of a step as a fraction of the budget (``"normalized"`` only).
         project_every_step: project after every step (default False: only at the end).
         random_start: uniform start inside the budget (default True); else ``Delta_bar``.
+        restarts: independent random starts per state, the best kept (vertex rule only;
+            default 1).
 
     After a call, ``last_alpha`` holds the final duals, shape ``(N, 2 * n_keys)`` (``None``
     for the vertex rule, which has no dual).
@@ -90,10 +94,13 @@ class WhiteBoxAttack(DeltaAttack):
     def __init__(self, policy, delta_m: float = 0.05, delta_a: float = 0.01, *,
                  steps: int = 2, eta: float = 0.01, xi: float = 0.01,
                  step_rule: str = "frank_wolfe", step_size: float = 0.25,
-                 project_every_step: bool = False, random_start: bool = True, **kwargs):
+                 project_every_step: bool = False, random_start: bool = True,
+                 restarts: int = 1, **kwargs):
         super().__init__(policy, delta_m, delta_a, **kwargs)
         if not (isinstance(steps, int) and steps >= 0):
             raise ValueError(f"steps must be an int >= 0, got {steps!r}")
+        if not (isinstance(restarts, int) and restarts >= 1):
+            raise ValueError(f"restarts must be an int >= 1, got {restarts!r}")
         if step_rule not in STEP_RULES:
             raise ValueError(f"step_rule must be one of {STEP_RULES}, got {step_rule!r}")
         for name, v in (("eta", eta), ("xi", xi), ("step_size", step_size)):
@@ -102,6 +109,7 @@ class WhiteBoxAttack(DeltaAttack):
         self.steps, self.eta, self.xi = steps, float(eta), float(xi)
         self.step_rule, self.step_size = step_rule, float(step_size)
         self.project_every_step, self.random_start = bool(project_every_step), bool(random_start)
+        self.restarts = restarts
         self.last_alpha: torch.Tensor | None = None
 
     def _search(self, flat, obs, clean_action, dims):
@@ -150,10 +158,14 @@ class WhiteBoxAttack(DeltaAttack):
         ascent, ``f(v) >= f(Delta_j) + <grad, v - Delta_j> >= f(Delta_j)``; on a network the
         best iterate is kept. ``J`` gradients and one forward pass; always feasible.
         """
-        P, n, dev = self.perturbation, flat.shape[0], flat.device
-        delta = (P.sample(n, dims, generator=self.generator, device=dev) if self.random_start
-                 else P.zeros(n, dims, device=dev))
-        best, best_f = delta, torch.full((n,), -1.0, device=dev)
+        P, n, dev, R = self.perturbation, flat.shape[0], flat.device, self.restarts
+        if R > 1:   # R independent starts per state, run as one batch of R * N rows
+            flat = torch.cat([flat] * R)
+            obs = {k: v.repeat(R, 1) for k, v in obs.items()}
+            clean_action = clean_action.repeat(R, 1)
+        delta = (P.sample(n * R, dims, generator=self.generator, device=dev)
+                 if self.random_start else P.zeros(n * R, dims, device=dev))
+        best, best_f = delta, torch.full((n * R,), -1.0, device=dev)
         for _ in range(self.steps):
             d = delta.detach().requires_grad_(True)
             f = self._f(flat, obs, d, dims, clean_action)
@@ -165,6 +177,11 @@ class WhiteBoxAttack(DeltaAttack):
                 delta = P.vertex_oracle(grad_f, dims)   # the linear oracle, per ball
         with torch.no_grad():
             f = self._f(flat, obs, delta, dims, clean_action)
-            best = torch.where((f > best_f).unsqueeze(-1), delta, best)
+            better = f > best_f
+            best = torch.where(better.unsqueeze(-1), delta, best)
+            if R > 1:   # the best start of each state
+                best_f = torch.where(better, f, best_f)
+                i = best_f.reshape(R, n).argmax(0)
+                best = best.reshape(R, n, -1)[i, torch.arange(n, device=dev)]
         self.last_alpha = None
         return P.project(best.detach(), dims)
