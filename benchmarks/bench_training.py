@@ -1,7 +1,7 @@
 """Training-speed table of issue #7: every figure a ratio taken in one run, on one machine.
 
     python benchmarks/bench_training.py            # full table (~10 min on a shared 2-core box)
-    python benchmarks/bench_training.py --short    # quick check (~3-5 min)
+    python benchmarks/bench_training.py --short    # quick check (~3-5 min; loops of 10 episodes)
     python benchmarks/bench_training.py --only update her --json out.json
 
 Sections (each prints one markdown table; ``--only`` picks some):
@@ -611,7 +611,7 @@ def main(argv=None):
             [[r["task"], r["attack"], r["ms"], r["x_policy_fwd"], r["x_td3_update"], r["mean_f"]]
              for r in rows]))
     if "loops" in args.only:
-        rows = res["loops"] = loops(args.task, 4 if short else 16)
+        rows = res["loops"] = loops(args.task, 10 if short else 24)  # episodes of 50 steps per loop
         tables.append(md_table(
             f"Training loops, {args.task}, L = 50 learning steps per 50-step episode, batch 256",
             ["loop", "CPU ms / env step", "x SB3 speed (CPU)", "x TD3-HER time (CPU)",

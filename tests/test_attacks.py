@@ -483,13 +483,14 @@ def test_factory_names_and_errors():
     with pytest.raises(ValueError, match="does not read"):
         make_attack("random", actor, keys="achieved_goal")
     assert sorted(ATTACKS) == sorted(
-        ["random", "gaussian", "whitebox", "blackbox", "mixed", "pgd", "critic", "vertex"])
+        ["random", "gaussian", "whitebox", "blackbox", "mixed", "pgd", "critic", "vertex",
+         "strongest"])
     for name in ATTACKS:
         a = make_attack(name, actor, critic=critic, std=torch.ones(4), seed=0)
         assert type(a).__name__.lower().startswith(
             {"random": "random", "gaussian": "gaussian", "whitebox": "whitebox",
              "blackbox": "blackbox", "mixed": "mixed", "pgd": "pgd", "critic": "critic",
-             "vertex": "vertex"}[name])
+             "vertex": "vertex", "strongest": "strongest"}[name])
     m = make_attack("mixed", actor, seed=0, delta_m=0.2, omega=0.3, whitebox=dict(steps=4),
                     blackbox=dict(iterations=5))
     assert m.omega == 0.3 and m.whitebox.steps == 4 and m.blackbox.iterations == 5
@@ -655,3 +656,25 @@ def test_critic_attack_vertex_rule_lowers_q_more_than_one_normalized_step():
     q_nm = nm.q_value(td, {"observation": td["observation"]}, nm.last_delta, (4,))
     assert fw.perturbation.is_feasible(fw.last_delta, (4,)).all()
     assert (q_fw <= q0 + 1e-6).all() and q_fw.mean() < q_nm.mean()
+
+
+def test_strongest_is_never_weaker_than_any_member_state_by_state(reach):
+    _, actor, _, _, states = reach
+    budget = dict(delta_m=0.002, delta_a=0.002)
+    strongest = make_attack("strongest", actor, seed=0, **budget)
+    with torch.no_grad():
+        f = strongest.divergence(states)
+    assert set(strongest.last_member_f) == {"whitebox", "vertex", "pgd", "random_search",
+                                            "random_vertex_search", "blackbox"}
+    for name, fm in strongest.last_member_f.items():
+        assert (f >= fm - 1e-7).all(), name
+    assert strongest.perturbation.is_feasible(strongest.last_delta, (6,)).all()
+    # and at least as strong as the Table II mixed attack's white-box run on its own
+    with torch.no_grad():
+        f_wb = make_attack("whitebox", actor, seed=0, restarts=2, steps=1, **budget
+                           ).divergence(states)
+    assert f.mean() >= f_wb.mean()
+    with pytest.raises(ValueError, match="searches"):
+        from rgcrl_trl.attacks import StrongestAttack
+        StrongestAttack(actor, **budget, members={
+            "w": make_attack("whitebox", actor, delta_m=0.1, delta_a=0.002)})

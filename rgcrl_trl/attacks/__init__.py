@@ -4,6 +4,8 @@
   budgets of Eq. 5 and an exact L1-ball projection.
 * :mod:`.objective`: ``f`` of Eq. 4, ``||pi(s||g) - pi(s~||g)||_2``.
 * :mod:`.whitebox` (Eq. 5-9), :mod:`.blackbox` (Algorithm 1), :mod:`.mixed` (Eq. 3).
+* :mod:`.strongest`: per state, the best of a pool (white-box, vertex, PGD, random and
+  random-vertex search, black-box): the attack robustness is claimed against.
 * :mod:`.vertex`: every vertex of the budget, the exact optimum for a locally linear policy
   (the reference of ``docs/attacks.md``).
 * zoo: :mod:`.noise` (uniform / Gaussian), :mod:`.pgd` (L-inf, normalised units),
@@ -23,6 +25,7 @@ from .noise import GaussianAttack, RandomAttack
 from .objective import PolicyDivergence
 from .perturbation import PerturbationSet, project_l1_ball, sample_l1_ball
 from .pgd import PGDAttack
+from .strongest import StrongestAttack
 from .transform import ObservationAttack
 from .vertex import VertexAttack
 from .whitebox import WhiteBoxAttack
@@ -40,6 +43,7 @@ __all__ = [
     "PerturbationSet",
     "PolicyDivergence",
     "RandomAttack",
+    "StrongestAttack",
     "VertexAttack",
     "WhiteBoxAttack",
     "make_attack",

@@ -1,7 +1,7 @@
 """``make_attack(name, policy, **cfg)``: build any attack of the package by name.
 
 Names: ``random``, ``gaussian``, ``whitebox``, ``blackbox``, ``mixed``, ``pgd``, ``critic``,
-``vertex``.
+``vertex``, ``strongest``.
 Shared arguments (``delta_m``, ``delta_a``, ``keys``, ``out_keys``, ``action_key``) go to
 every attack that takes them; the rest go to the attack's class (see each class). For
 ``mixed``, ``whitebox={...}`` and ``blackbox={...}`` hold the sub-attacks' own arguments;
@@ -22,6 +22,7 @@ from .critic import CriticAttack
 from .mixed import MixedAttack
 from .noise import GaussianAttack, RandomAttack
 from .pgd import PGDAttack
+from .strongest import StrongestAttack
 from .vertex import VertexAttack
 from .whitebox import WhiteBoxAttack
 
@@ -36,6 +37,7 @@ ATTACKS = {
     "pgd": PGDAttack,
     "critic": CriticAttack,
     "vertex": VertexAttack,
+    "strongest": StrongestAttack,
 }
 
 
