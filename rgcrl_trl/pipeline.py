@@ -52,11 +52,18 @@ def setup_run(cfg, method: str):
     return run_dir, make_logger(cfg, run_dir, exp_name, wandb_id=wandb_id)
 
 
+def eval_seed(cfg) -> int:
+    """The test seed of a run: every evaluation (per epoch and final, clean and attacked)
+    re-seeds the evaluation env with it, so that its figures depend on the weights and this
+    seed only, not on how many evaluations came before or on a resume."""
+    return int(cfg.env.seed) + EVAL_SEED_OFFSET
+
+
 def make_envs(cfg):
     """``(train_env, eval_env)``; the evaluation env has its own seed."""
     T = cfg.env.episode_steps
     env = make_env(cfg.env.task, seed=cfg.env.seed, max_episode_steps=T)
-    eval_env = make_env(cfg.env.task, seed=cfg.env.seed + EVAL_SEED_OFFSET, max_episode_steps=T)
+    eval_env = make_env(cfg.env.task, seed=eval_seed(cfg), max_episode_steps=T)
     return env, eval_env
 
 
@@ -134,7 +141,8 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
                                  episodes_per_epoch=cfg.collector.episodes_per_epoch,
                                  every_epochs=cfg.eval.every_epochs, extra=extra_eval,
                                  progress_path=run_dir / "progress.json",
-                                 train_metrics=lambda: dict(train_log.last))
+                                 train_metrics=lambda: dict(train_log.last),
+                                 seed=eval_seed(cfg))
     evaluation.register(trainer)
     run_state = RunState(run_dir, cfg_to_dict(cfg),
                          every_episodes=cfg.checkpoint.every_epochs * cfg.collector.episodes_per_epoch,
@@ -143,6 +151,7 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
     run_state.register(trainer)  # after the evaluation: a saved epoch includes its evaluation
 
     def final_eval():
+        eval_env.set_seed(eval_seed(cfg))
         out = evaluate_policy(eval_env, actor, cfg.eval.final_episodes, T)
         for prefix, fn in (extra_eval or {}).items():
             out.update({f"{prefix}/{k}": v for k, v in fn(actor, cfg.eval.final_episodes).items()})
@@ -217,6 +226,7 @@ def attacked_eval(cfg, eval_env, attack_section, seed_offset: int = 1):
     from rgcrl_trl.evaluate import evaluate_under_attack
 
     def fn(policy, episodes):
+        eval_env.set_seed(eval_seed(cfg))   # the clean evaluation's episodes, attacked
         attack = make_mixed_attack(attack_section, policy, seed=cfg.env.seed + seed_offset)
         return evaluate_under_attack(eval_env, policy, attack, episodes, cfg.env.episode_steps)
 

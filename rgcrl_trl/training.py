@@ -138,14 +138,16 @@ class EpochEvaluation(TrainerHookBase):
     Logs ``eval/success_rate``, ``eval/return``, ``epoch``, ``time/env_steps_per_s`` and
     ``time/elapsed_s``, prints one line per evaluation, and keeps the curve in ``history``.
     Extra evaluations (e.g. under attack) are added with ``extra={"eval_attacked": fn}``,
-    where ``fn(policy, episodes) -> dict`` of metrics.
+    where ``fn(policy, episodes) -> dict`` of metrics. With ``seed``, the env is re-seeded
+    before every evaluation, so every epoch is tested on the same episodes and a figure
+    depends on the weights and the seed only (not on earlier evaluations or a resume).
     """
 
     def __init__(self, env, policy, *, episodes: int, episode_steps: int,
                  episodes_per_epoch: int, every_epochs: int = 1,
                  extra: dict[str, Callable[[Any, int], dict]] | None = None, verbose: bool = True,
                  progress_path: str | Path | None = None,
-                 train_metrics: Callable[[], dict] | None = None):
+                 train_metrics: Callable[[], dict] | None = None, seed: int | None = None):
         self.env, self.policy = env, policy
         self.episodes, self.episode_steps = episodes, episode_steps
         self.episodes_per_epoch, self.every_epochs = episodes_per_epoch, every_epochs
@@ -153,6 +155,7 @@ class EpochEvaluation(TrainerHookBase):
         self.verbose = verbose
         self.progress_path = progress_path  # curve rewritten (atomically) after each evaluation
         self.train_metrics = train_metrics  # e.g. TrainLog's latest train/ values, for the curve
+        self.seed = seed  # if set, env.set_seed(seed) before every evaluation (same test episodes)
         self.episodes_seen = 0
         self.history: list[dict] = []
         self._t0 = time.perf_counter()
@@ -175,6 +178,8 @@ class EpochEvaluation(TrainerHookBase):
         env_steps = self.episodes_seen * self.episode_steps
         t_eval = time.perf_counter()
         row = {"epoch": epoch, "env_steps": env_steps}
+        if self.seed is not None:
+            self.env.set_seed(self.seed)
         row.update({f"eval/{k}": v for k, v in evaluate_policy(
             self.env, self.policy, self.episodes, self.episode_steps).items() if k != "episodes"})
         for prefix, fn in self.extra.items():

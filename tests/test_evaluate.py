@@ -201,3 +201,31 @@ def test_a_runs_state_pt_is_evaluated_like_its_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="is not an rgcrl-trl checkpoint or state"):
         torch.save({"format": CHECKPOINT_FORMAT, "kind": "other"}, tmp_path / "x.pt")
         load_policy(tmp_path / "x.pt")
+
+
+def test_recipe_evaluation_depends_on_the_weights_and_test_seed_only():
+    """The recipes' per-epoch (and final) evaluations re-seed the evaluation env: the same
+    policy gets the same clean and attacked figures whatever ran on that env before (an
+    earlier evaluation, a resumed run's replayed epochs). Without the re-seed they drift."""
+    from rgcrl_trl.pipeline import attacked_eval, eval_seed
+    from rgcrl_trl.training import EpochEvaluation
+
+    cfg = load_config(ROOT / "recipes" / "config_rgcrl.yaml", [])
+    policy = reacher()
+
+    def hook(env, seed):
+        return EpochEvaluation(env, policy, episodes=3, episode_steps=50, episodes_per_epoch=1,
+                               extra=attacked_eval(cfg, env, cfg.attack), verbose=False,
+                               seed=seed)
+
+    env = make_env("Reach", seed=eval_seed(cfg))
+    ev = hook(env, eval_seed(cfg))
+    first = ev(None)
+    evaluate_policy(env, policy, 2, 50)          # the env used for something else in between
+    second = ev(None)
+    keys = [k for k in first if k.startswith(("eval/", "eval_attacked/"))]
+    assert keys and all(first[k] == second[k] for k in keys)
+    drifting = EpochEvaluation(make_env("Reach", seed=eval_seed(cfg)), policy, episodes=3,
+                               episode_steps=50, episodes_per_epoch=1, verbose=False)
+    a, b = drifting(None), drifting(None)
+    assert a["eval/return"] != b["eval/return"]
