@@ -58,8 +58,9 @@ def atomic_write_json(obj: Any, path: str | Path) -> None:
 
 
 def load_checkpoint(path: str | Path, kind: str | None = "checkpoint") -> dict:
-    """Load a ``checkpoint.pt`` (or, ``kind="state"``, a ``state.pt``; ``kind=None``: either)
-    with ``weights_only=True``: never executes code from the file."""
+    """Load a ``checkpoint.pt`` (or, ``kind="state"``, a ``state.pt``; ``kind="policy"``, a
+    released policy of :mod:`rgcrl_trl.export`; ``kind=None``: any) with
+    ``weights_only=True``: never executes code from the file."""
     path = Path(path)
     what = kind or "checkpoint"
     if not path.is_file():
@@ -71,7 +72,7 @@ def load_checkpoint(path: str | Path, kind: str | None = "checkpoint") -> dict:
             f"refusing to load {str(path)!r}: it is not a plain-weights {what} "
             f"({str(err).strip().splitlines()[0]})"
         ) from None
-    kinds = ("checkpoint", "state") if kind is None else (kind,)
+    kinds = ("checkpoint", "state", "policy") if kind is None else (kind,)
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT \
             or ckpt.get("kind", "checkpoint") not in kinds:
         raise ValueError(f"{str(path)!r} is not an rgcrl-trl {' or '.join(kinds)} "
@@ -81,10 +82,13 @@ def load_checkpoint(path: str | Path, kind: str | None = "checkpoint") -> dict:
 
 def load_policy_weights(path: str | Path) -> dict:
     """``{"config", "actor", "normalizer", "loss"}`` state dicts of a run's networks, from its
-    final ``checkpoint.pt`` or from the ``state.pt`` of a run in progress or stopped (the
+    final ``checkpoint.pt``, from a released policy (no ``"loss"``) or from the ``state.pt``
+    of a run in progress or stopped (the
     networks as they are at that point: ``trainer.loss_module`` holds the actor's weights
     under ``actor_network_params.``). Read with ``weights_only=True``."""
     ckpt = load_checkpoint(path, kind=None)
+    if ckpt.get("kind") == "policy":   # a released policy: actor and normaliser only
+        return ckpt
     if ckpt.get("kind") != "state":
         return ckpt
     trainer = ckpt["trainer"]

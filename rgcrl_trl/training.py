@@ -236,6 +236,8 @@ class FinalArtifacts(TrainerHookBase):
         self.config, self.modules, self.evaluation = config, modules, evaluation
         self.final_eval, self.counters = final_eval, counters
         self.total_frames, self.keep_state = total_frames, keep_state
+        from rgcrl_trl.export import code_commit
+        self.commit = code_commit()
         self.summary: dict | None = None
         self.completed = False
 
@@ -254,6 +256,7 @@ class FinalArtifacts(TrainerHookBase):
         final_eval_s = time.perf_counter() - t_final
         counters = self.counters() if self.counters is not None else {}
         ckpt = {"format": CHECKPOINT_FORMAT, "config": self.config, "counters": counters,
+                "commit": self.commit,
                 **{name: m.state_dict() for name, m in self.modules.items()}}
         atomic_torch_save(ckpt, self.run_dir / "checkpoint.pt")
         self.summary = {
@@ -267,6 +270,7 @@ class FinalArtifacts(TrainerHookBase):
             "train_env_steps_per_s": train_rate,
             "curve": self.evaluation.history,
             "checkpoint": str(self.run_dir / "checkpoint.pt"),
+            "commit": self.commit,   # the code of the process that finished the run
         }
         atomic_write_json(self.summary, self.run_dir / "summary.json")
         self.completed = True

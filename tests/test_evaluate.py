@@ -10,7 +10,7 @@ from tensordict.nn import TensorDictModule
 from rgcrl_trl.config import load_config
 from rgcrl_trl.envs import make_env
 from rgcrl_trl.evaluate import (attack_from_config, evaluate_checkpoint, evaluate_policy,
-                                evaluate_under_attack, main, parse_scales)
+                                evaluate_under_attack, load_policy, main, parse_scales)
 from rgcrl_trl.models import make_actor_critic
 from rgcrl_trl.training import CHECKPOINT_FORMAT, cfg_to_dict
 
@@ -229,3 +229,46 @@ def test_recipe_evaluation_depends_on_the_weights_and_test_seed_only():
                                episode_steps=50, episodes_per_epoch=1, verbose=False)
     a, b = drifting(None), drifting(None)
     assert a["eval/return"] != b["eval/return"]
+
+
+def _tiny_checkpoint(tmp_path, method: str):
+    """A real recipe checkpoint of ``method`` from the tiniest run (tests/test_recipes.py)."""
+    import importlib.util
+
+    tiny = ["collector.epochs=1", "collector.episodes_per_epoch=1", "collector.learning_steps=2",
+            "eval.final_episodes=1", "eval.episodes=1", "replay.batch_size=16",
+            "logger.backend=none", "eval.attacked=false", "logger.progress_bar=false",
+            f"logger.out_dir={tmp_path}", f"logger.exp_name={method}"]
+    spec = importlib.util.spec_from_file_location(method, ROOT / "recipes" / f"{method}.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    recipe.main(tiny)
+    return tmp_path / method / "checkpoint.pt"
+
+
+@pytest.mark.parametrize("method", ["td3_her", "sac_her", "rddpg_her", "rgcrl"])
+def test_released_policy_loads_and_acts_like_its_checkpoint(tmp_path, method):
+    """models/<task>/<method>_s<seed>.pt: actor + normaliser + config + commit, small, loaded by
+    load_policy (weights_only) to the same actions as the checkpoint it came from."""
+    from rgcrl_trl.export import export_policy
+    from rgcrl_trl.attacks.measure import load_policy as load_with_critic
+
+    ckpt = _tiny_checkpoint(tmp_path, method)
+    assert torch.load(ckpt, weights_only=True)["commit"]        # recipes record their code
+    dst = tmp_path / "models" / "Reach" / f"{method}_s0.pt"
+    meta = export_policy(ckpt, dst, evaluation={
+        "episodes": 1, "seed": 7, "clean": {"success_rate": 1.0}, "attack": "mixed",
+        "attacked": [{"scale": 1.0, "success_rate": 1.0, "robustness": 0.01,
+                      "delta_m": 0.0015, "delta_a": 0.0015}]})
+    assert meta["method"] == method and meta["task"] == "Reach" and meta["env_steps"] == 50
+    assert meta["evaluation"]["robustness"] == 0.01 and meta["commit"]
+    assert dst.stat().st_size < ckpt.stat().st_size / 2           # no critic, no optimiser
+    a, _, _ = load_policy(ckpt)
+    b, _, cfg = load_policy(dst)
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    td = make_env("Reach", seed=1).reset()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):   # SAC-HER: its mode
+        torch.testing.assert_close(a(td.clone())["action"], b(td.clone())["action"])
+    assert cfg["env"]["task"] == "Reach"
+    with pytest.raises(ValueError, match="released policy"):
+        load_with_critic(dst)

@@ -49,7 +49,11 @@ def load_policy(path: str):
     env = make_env(cfg["env"]["task"], max_episode_steps=cfg["env"]["episode_steps"])
     _, critic, _ = make_actor_critic(env)
     critic.module.__dict__["normalizer"] = normalizer  # share the loaded statistics
-    loss_state = load_policy_weights(path)["loss"]
+    weights = load_policy_weights(path)
+    if "loss" not in weights:
+        raise ValueError(f"{str(path)!r} is a released policy: it holds no critic (the "
+                         f"critic attack needs the run's checkpoint.pt or state.pt)")
+    loss_state = weights["loss"]
     prefix = "qvalue_network_params."  # TD3 / RGCAC / SAC: twin critics stacked on dim 0
     critic_state = {k[len(prefix):]: v[0] for k, v in loss_state.items() if k.startswith(prefix)}
     if not critic_state:  # DDPG (RDDPG-HER): one critic
