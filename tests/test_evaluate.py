@@ -254,9 +254,10 @@ def test_released_policy_loads_and_acts_like_its_checkpoint(tmp_path, method):
     from rgcrl_trl.attacks.measure import load_policy as load_with_critic
 
     ckpt = _tiny_checkpoint(tmp_path, method)
-    assert torch.load(ckpt, weights_only=True)["commit"]        # recipes record their code
+    recorded = torch.load(ckpt, weights_only=True)["commit"]  # recipes record their code
     dst = tmp_path / "models" / "Reach" / f"{method}_s0.pt"
-    meta = export_policy(ckpt, dst, evaluation={
+    # (outside a git checkout nothing is recorded and the commit must be given)
+    meta = export_policy(ckpt, dst, commit=None if recorded else "abc1234", evaluation={
         "episodes": 1, "seed": 7, "clean": {"success_rate": 1.0}, "attack": "mixed",
         "attacked": [{"scale": 1.0, "success_rate": 1.0, "robustness": 0.01,
                       "delta_m": 0.0015, "delta_a": 0.0015}]})
