@@ -15,34 +15,34 @@ Choices (the paper gives none of them; defaults in brackets):
   ``(s, Delta)`` because ``f`` of different states are different functions and the
   per-state GPs are exact, small (``<= I`` points) and embarrassingly parallel.
 * Budget of queries [``iterations=10``]: ``I`` policy queries per state in total, of which
-  the first ``n_init`` [2] are uniform in the budget (with an empty memory the UCB of the
-  prior is constant, so its argmax is arbitrary). ``1`` more batched call gives
-  ``pi(s||g)``.
+  the first ``n_init`` [2] are drawn from the candidates' distribution (with an empty memory
+  the UCB of the prior is constant, so its argmax is arbitrary). ``1`` more batched call
+  gives ``pi(s||g)``.
 * Surrogate [Matern-5/2, zero mean, fixed hyperparameters]: inputs are the deviation from
   ``Delta_bar`` divided by the budget of its block (each ball becomes the unit L1 ball),
-  outputs are standardised per state; lengthscale = ``lengthscale`` x the median pairwise
-  distance of uniform draws in that domain [1.0], outputscale 1, noise variance 1e-3.
-  Marginal-likelihood fitting (``fit_steps`` Adam steps on the summed batch MLL) is off by
-  default [0]: with ``<= I`` points per GP it is poorly determined and it dominates the cost.
-  The UCB is evaluated from the exact posterior mean and *marginal* variance (tested equal
-  to gpytorch's own q=1 posterior): gpytorch's ``model(x)`` builds the joint ``C x C`` test
-  covariance, which made one iteration ~10x slower at ``N = C = 256``.
-* Search space: everything is drawn in the unit-ball coordinates the GP reads (the
-  projection onto a ball and uniform draws in it scale with the radius), so candidates
-  are never rescaled; only the probe sent to the policy is mapped back to the budget.
-* Cost (``benchmarks/bench_training.py``, 1 thread, ``N = 256``, ``I = 10``, ``C = 256``,
-  CPU time): PickAndPlace (19 features) ~0.45 s per batch (1.15 s before the closed-form
-  posterior, unit-ball coordinates, one uniform per coordinate and Michelot's projection),
-  Reach ~0.23 s (0.39 s), the same mean f (6 seeds); ``C = 128`` halves it for a ~5%
-  weaker attack.
+  outputs are standardised per state; lengthscale = ``lengthscale`` [1.0] x the median
+  pairwise distance of draws from the candidate distribution, outputscale 1, noise variance
+  1e-3. Marginal-likelihood fitting (``fit_steps`` Adam steps on the summed batch MLL) is
+  off by default [0]: with ``<= I`` points per GP it is poorly determined and it dominates
+  the cost. The UCB is evaluated from the exact posterior mean and *marginal* variance
+  (tested equal to gpytorch's own q=1 posterior); gpytorch's ``model(x)`` builds the joint
+  ``C x C`` test covariance.
 * Acquisition [``beta=2.0``]: ``UCB(Delta) = mu(Delta) + sqrt(beta) sigma(Delta)`` (botorch's
-  ``UpperConfidenceBound`` definition), maximised over a fresh random candidate set per state
-  and iteration [``n_candidates=256``]: a fraction ``local_frac`` [0.5] is drawn around the
-  current best probe (uniform in an L1 ball of ``local_radius`` [0.25] of the budget, then
-  projected onto the budget), the rest uniformly in the budget.
+  ``UpperConfidenceBound`` definition), maximised over a fresh candidate set per iteration
+  [``n_candidates=16``]. By default every candidate is a random **vertex** of the budget
+  (``vertex_frac`` [1.0]; the whole budget of each ball on one coordinate), one set shared
+  by all states: the optimum of a locally linear ``f`` is a vertex, and uniform points of a
+  high-dimensional L1 ball are far from all of them. ``vertex_frac < 1`` adds uniform draws
+  inside the budget (shared), ``local_frac`` [0.0] per-state draws around the incumbent
+  (uniform in an L1 ball of ``local_radius`` [0.25] of the budget, projected back).
+  Candidates already probed are skipped. Strength and cost of these choices:
+  ``docs/attacks.md`` (frontier).
+* Search space: everything is drawn in the unit-ball coordinates the GP reads, so
+  candidates are never rescaled; only the probe sent to the policy is mapped to the budget.
 
 What it does not do: no gradient-based optimisation of the acquisition (candidate search
-only), no batch (q > 1) acquisition, and no GP shared across states or calls.
+only), no batch (q > 1) acquisition, and no GP shared across states or calls. With ten
+queries it is not stronger than random search over the vertices (``docs/attacks.md``).
 """
 from __future__ import annotations
 
