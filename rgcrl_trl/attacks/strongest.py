@@ -20,7 +20,7 @@ After a call, ``last_member_f`` maps each member's name to its ``f`` per state a
 
 What it does not do: it is not adaptive across steps (each call is independent), it does
 not include a learned adversary (an RL policy trained to make the victim fail), and its cost
-is the sum of its members' (on Push the vertex enumeration is ~1300 policy rows per state).
+is the sum of its members' (on Push the vertex enumeration is 1296 policy rows per state).
 """
 from __future__ import annotations
 

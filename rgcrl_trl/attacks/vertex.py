@@ -7,7 +7,7 @@ additive ball per perturbed key); its vertices are the tuples of one vertex per 
 vertex of an L1 ball of radius ``r`` in ``d`` dimensions puts the whole budget on one
 coordinate: ``+-r e_i``, ``2d`` of them. :class:`VertexAttack` evaluates ``f`` at *every*
 tuple, ``prod_b 2 d_b`` of them per state (``(2 * 6)^2 = 144`` on Reach, ``(2 * 18)^2 = 1296``
-on Push and PickAndPlace), in batched policy calls, and returns the best one.
+on Push, ``(2 * 19)^2 = 1444`` on PickAndPlace), in batched policy calls, and returns the best one.
 
 For a policy that is linear over the budget this is the exact maximiser; for a ReLU network
 on budgets as small as ours it is exact up to the curvature inside one ball, and it is always
