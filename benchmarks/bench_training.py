@@ -606,7 +606,7 @@ def main(argv=None):
         if not short and args.task != "Reach":
             rows += attack_times("Reach", 10, update_ms)
         tables.append(md_table(
-            "Attacks, batch 256, random actor with fitted normaliser, budget 0.002 / 0.002",
+            "Attacks, batch 256, random actor with fitted normaliser, the recipes' attack and budget",
             ["task", "attack", "CPU ms", "x policy forward", "x TD3 update (torchrl)", "mean f"],
             [[r["task"], r["attack"], r["ms"], r["x_policy_fwd"], r["x_td3_update"], r["mean_f"]]
              for r in rows]))
