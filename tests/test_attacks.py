@@ -610,8 +610,8 @@ def test_frank_wolfe_steps_ascend_on_a_linear_policy_and_beat_the_lagrangian(rea
         fw = make_attack("whitebox", net, seed=0, **budget).divergence(states).mean()
         lag = make_attack("whitebox", net, seed=0, step_rule="normalized", steps=10,
                           **budget).divergence(states).mean()
-    assert fw >= 0.85 * opt, float(fw / opt)         # measured: 0.90 (random Reach policy)
-    assert fw > 1.2 * lag, float(fw / lag)            # measured: ~1.4x
+    assert fw >= 0.85 * opt, float(fw / opt)         # measured: 0.88 (this random Reach policy)
+    assert fw > 1.2 * lag, float(fw / lag)            # measured: 1.46x
 
 
 def test_vertex_attack_refuses_a_blown_up_set():
