@@ -253,12 +253,12 @@ def test_blackbox_beats_random_search_at_equal_queries(reach):
         f_rs = rs.divergence(states, rs.perturb(states))
         q_rs = rs.n_policy_calls - c0 - 2
     assert q_bb == q_rs == 11            # 10 probes + the clean action, batched
-    assert f_bb.mean() > 1.2 * f_rs.mean()      # measured: ~1.4x
+    assert f_bb.mean() > 1.6 * f_rs.mean()      # measured: 2.1x (1.4x with the old candidates)
     # also against random search on the balls' boundary (where uniform draws are weakest)
     rs_b = RandomAttack(actor, 0.05, 0.01, seed=0, n_samples=10, boundary=True)
     with torch.no_grad():
         f_rs_b = rs_b.divergence(states, rs_b.perturb(states))
-    assert f_bb.mean() > 1.1 * f_rs_b.mean()
+    assert f_bb.mean() > 1.4 * f_rs_b.mean()    # measured: 1.84x
     torch.testing.assert_close(bb.last_f, f_bb)  # returns the best probe it evaluated
 
 
