@@ -10,7 +10,7 @@ Sections (each prints one markdown table; ``--only`` picks some):
 ``matmul``   this machine's sgemm rate (the denominator of every floating-point floor);
 ``update``   one learning step (critic + 1/2 actor + optimisers + target update) on a
              PickAndPlace batch of 256, its matmul FLOPs (``FlopCounterMode``) and its
-             floor = FLOPs / sgemm rate; TorchRL's TD3 path beside the fused stepper;
+             floor = FLOPs / sgemm rate; TorchRL's TD3 beside the recipes' losses;
 ``her``      HER sample time per batch of 256 at fills of 1e4, 1e5, 1e6 transitions, the
              whole-episode Transform path beside the two-step gather;
 ``attacks``  white-box, black-box and mixed attack time per batch of 256 states;
@@ -19,7 +19,7 @@ Sections (each prints one markdown table; ``--only`` picks some):
              projected time of the paper's full PickAndPlace run (2e6 env steps, L = 50);
 ``memory``   peak resident memory of a process holding a full 1e6-transition PickAndPlace
              HER buffer (one real episode's keys, replicated), in a subprocess;
-``compile``  (opt-in) ``torch.compile`` of the fused critic step: compile time, and its CPU
+``compile``  (opt-in) ``torch.compile`` of the critic loss: compile time, and its CPU
              time against the same code run eagerly.
 
 Speeds are ratios against a baseline measured in the same run (the machine is shared; GUIDE
@@ -33,7 +33,6 @@ any target; the table says which are met.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import functools
 import importlib.util
 import json
@@ -155,12 +154,13 @@ def synthetic_batch(env, n: int = BATCH, seed: int = 0):
 
 
 def build_update(env, method: str, variant: str):
-    """``(step_fn, loss)``: one learning step (stepper.step + SoftUpdate) as the recipes do."""
+    """``step_fn``: one learning step (stepper.step + SoftUpdate) as the recipes do."""
     from torchrl.objectives import SoftUpdate, TD3Loss
     from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
     from rgcrl_trl.models import make_actor_critic
     from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
+    from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
     from rgcrl_trl.pipeline import trainable
 
     torch.manual_seed(0)
@@ -168,28 +168,21 @@ def build_update(env, method: str, variant: str):
     normalizer.update(synthetic_batch(env, 1000, seed=1))
     spec = env.full_action_spec["action"]
     adam = functools.partial(torch.optim.Adam, lr=1e-3)
-    if variant.endswith("+fused adam"):
+    if "fused adam" in variant:
         adam = functools.partial(torch.optim.Adam, lr=1e-3, fused=True)
+    kw = dict(action_spec=spec, num_qvalue_nets=2, policy_noise=0.2, noise_clip=0.5)
     if method == "td3":
-        loss = TD3Loss(actor, critic, action_spec=spec, num_qvalue_nets=2, policy_noise=0.2,
-                       noise_clip=0.5, loss_function="l2")
+        td3 = TD3Loss if variant.startswith("torchrl") else GoalConditionedTD3Loss
+        loss = td3(actor, critic, loss_function="l2", **kw)
     else:
-        loss = RGCACLoss(actor, critic, action_spec=spec, num_qvalue_nets=2, policy_noise=0.2,
-                         noise_clip=0.5, beta=0.015)
+        loss = RGCACLoss(actor, critic, beta=0.015, **kw)
     loss.make_value_estimator(gamma=0.98)
     target = SoftUpdate(loss, tau=0.005)
     oa, oc = adam(trainable(loss.actor_network_params)), adam(trainable(loss.qvalue_network_params))
-    fused = variant.startswith("fused")
     if method == "td3":
-        if fused:
-            from rgcrl_trl.objectives.fused import FusedTD3OptimizationStepper
-            stepper = FusedTD3OptimizationStepper(oa, oc, policy_update_delay=2)
-        else:
-            stepper = TD3OptimizationStepper(oa, oc, policy_update_delay=2)
+        stepper = TD3OptimizationStepper(oa, oc, policy_update_delay=2)
     else:
-        ol = adam([loss.log_lambda])
-        kw = {} if not _has_fused_option() else {"fused": fused}
-        stepper = RGCACOptimizationStepper(oa, oc, ol, policy_update_delay=2, **kw)
+        stepper = RGCACOptimizationStepper(oa, oc, adam([loss.log_lambda]), policy_update_delay=2)
 
     class _Trainer:  # what a stepper reads from torchrl's Trainer
         loss_module = loss
@@ -207,23 +200,11 @@ def build_update(env, method: str, variant: str):
     return step
 
 
-def _has_fused_option() -> bool:
-    import inspect
-    from rgcrl_trl.objectives.rgcac import RGCACOptimizationStepper
-    return "fused" in inspect.signature(RGCACOptimizationStepper.__init__).parameters
-
-
 def update_variants() -> list[tuple[str, str]]:
-    out = [("td3", "torchrl TD3Loss + TD3OptimizationStepper")]
-    try:
-        import rgcrl_trl.objectives.fused  # noqa: F401
-        out += [("td3", "fused stepper"), ("td3", "fused stepper +fused adam")]
-    except ImportError:
-        pass
-    out += [("rgcac", "RGCACLoss + RGCACOptimizationStepper")]
-    if _has_fused_option():
-        out += [("rgcac", "fused RGCAC stepper"), ("rgcac", "fused RGCAC stepper +fused adam")]
-    return out
+    """The baseline (TorchRL's TD3 as it ships) and the two recipes' learning steps."""
+    return [("td3", "torchrl TD3Loss + TD3OptimizationStepper"),
+            ("td3", "GoalConditionedTD3Loss + fused Adam (TD3-HER recipe)"),
+            ("rgcac", "RGCACLoss + RGCACOptimizationStepper + fused Adam (RGCRL recipe)")]
 
 
 def count_update_flops(step) -> float:
@@ -265,37 +246,29 @@ def update_times(env, repeats: int, rate: float) -> list[dict]:
 
 
 def compile_lever(env, repeats: int) -> dict:
-    """torch.compile of the fused critic loss (forward + backward, the most frequent part of
-    a learning step): compile time and CPU ms against the same code run eagerly."""
-    from torchrl.objectives import TD3Loss
-
+    """torch.compile of the critic loss (``GoalConditionedTD3Loss.value_loss``, forward +
+    backward, the most frequent part of a learning step): compile time and CPU ms against the
+    same code run eagerly."""
     from rgcrl_trl.models import make_actor_critic
-    from rgcrl_trl.objectives.fused import FusedTD3
+    from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
 
     torch.manual_seed(0)
     actor, critic, normalizer = make_actor_critic(env)
     normalizer.update(synthetic_batch(env, 1000, seed=1))
-    loss = TD3Loss(actor, critic, action_spec=env.full_action_spec["action"], num_qvalue_nets=2,
-                   loss_function="l2")
+    loss = GoalConditionedTD3Loss(actor, critic, action_spec=env.full_action_spec["action"],
+                                  num_qvalue_nets=2, loss_function="l2")
     loss.make_value_estimator(gamma=0.98)
-    core, batch = FusedTD3(loss), synthetic_batch(env)
-    entries = {k: batch.get(k) for k in (core.obs_key, core.goal_key, core.action_key,
-                                         core.next_obs_key, core.next_goal_key, core.reward_key,
-                                         core.terminated_key)}
-
-    class _Batch(dict):   # what value_loss reads, as a plain mapping (no TensorDict in the graph)
-        get = dict.__getitem__
+    batch = synthetic_batch(env)
 
     def critic_loss():
-        obs_n, goal_n = core.normalize(entries[core.obs_key], entries[core.goal_key])
-        return core.value_loss(_Batch(entries), obs_n, goal_n)[0]
+        return loss.value_loss(batch)[0]
     compiled = torch.compile(critic_loss, dynamic=False)
 
     def run(fn):
         def go():
             fn().backward()
-            for w, b, _ in core.critic:
-                w.grad = b.grad = None
+            for p in loss.qvalue_network_params.values(True, True):
+                p.grad = None
         return go
     t0 = time.perf_counter()
     run(compiled)()
@@ -398,25 +371,7 @@ def attack_times(task: str, repeats: int, update_ms: float | None) -> list[dict]
 
 
 # --------------------------------------------------------------------------- loops
-@contextlib.contextmanager
-def proposed_wiring(module):
-    """The recipe with the wiring changes this issue proposes (fused stepper, fused Adam)."""
-    from rgcrl_trl.objectives.fused import FusedTD3OptimizationStepper
-
-    adam = torch.optim.Adam
-    saved = getattr(module, "TD3OptimizationStepper", None)
-    torch.optim.Adam = functools.partial(adam, fused=True)
-    if saved is not None:
-        module.TD3OptimizationStepper = FusedTD3OptimizationStepper
-    try:
-        yield
-    finally:
-        torch.optim.Adam = adam
-        if saved is not None:
-            module.TD3OptimizationStepper = saved
-
-
-def recipe_loop(name: str, task: str, episodes: int, tmp: str, wiring: bool = False) -> dict:
+def recipe_loop(name: str, task: str, episodes: int, tmp: str) -> dict:
     """Steady-state rate of a recipe: wall and CPU time from the end of its first episode to
     the end of its last one (setup, first episode and evaluation excluded), read at
     ``EpochEvaluation``'s per-episode call."""
@@ -426,8 +381,7 @@ def recipe_loop(name: str, task: str, episodes: int, tmp: str, wiring: bool = Fa
     args = [f"env.task={task}", "collector.epochs=1", f"collector.episodes_per_epoch={episodes}",
             "eval.episodes=1", "eval.final_episodes=1", "eval.attacked=false",
             "logger.backend=none", "logger.progress_bar=false", f"logger.out_dir={tmp}",
-            f"logger.exp_name={name}_{task}_{int(wiring)}", f"threads={torch.get_num_threads()}"]
-    ctx = proposed_wiring(module) if wiring else contextlib.nullcontext()
+            f"logger.exp_name={name}_{task}", f"threads={torch.get_num_threads()}"]
     marks, call = [], EpochEvaluation.__call__
 
     def marked(self, batch):
@@ -435,8 +389,7 @@ def recipe_loop(name: str, task: str, episodes: int, tmp: str, wiring: bool = Fa
         return call(self, batch)
     EpochEvaluation.__call__ = marked
     try:
-        with ctx:
-            module.main(args)
+        module.main(args)
     finally:
         EpochEvaluation.__call__ = call
     steps = (len(marks) - 1) * T
@@ -473,17 +426,8 @@ def sb3_loop(task: str, episodes: int, warmup_episodes: int = 2) -> dict:
 
 
 def loops(task: str, episodes: int) -> list[dict]:
-    runs = [("TD3-HER (recipe as wired)", lambda tmp: recipe_loop("td3_her", task, episodes, tmp))]
-    try:
-        import rgcrl_trl.objectives.fused  # noqa: F401
-        runs.append(("TD3-HER (proposed wiring: fused stepper + fused Adam)",
-                     lambda tmp: recipe_loop("td3_her", task, episodes, tmp, wiring=True)))
-    except ImportError:
-        pass
-    runs.append(("RGCRL (recipe as wired)", lambda tmp: recipe_loop("rgcrl", task, episodes, tmp)))
-    if len(runs) > 2:
-        runs.append(("RGCRL (proposed wiring: + fused Adam)",
-                     lambda tmp: recipe_loop("rgcrl", task, episodes, tmp, wiring=True)))
+    runs = [("TD3-HER (recipe)", lambda tmp: recipe_loop("td3_her", task, episodes, tmp)),
+            ("RGCRL (recipe)", lambda tmp: recipe_loop("rgcrl", task, episodes, tmp))]
     try:
         import stable_baselines3  # noqa: F401
         runs.insert(0, ("SB3 TD3 + HerReplayBuffer", lambda tmp: sb3_loop(task, episodes)))
@@ -497,7 +441,7 @@ def loops(task: str, episodes: int) -> list[dict]:
             rows.append(r)
             print(f"  {name}: {r['steps_per_s']:.1f} env steps/s", flush=True)
     sb3 = next((r for r in rows if r["loop"].startswith("SB3")), None)
-    td3 = next(r for r in rows if r["loop"].startswith("TD3-HER (recipe"))
+    td3 = next(r for r in rows if r["loop"] == "TD3-HER (recipe)")
     for r in rows:
         r["x_sb3_speed"] = r["steps_per_s"] / sb3["steps_per_s"] if sb3 else float("nan")
         r["x_sb3_speed_cpu"] = (sb3["cpu_s_per_step"] / r["cpu_s_per_step"]) if sb3 else float("nan")
@@ -590,7 +534,7 @@ def main(argv=None):
               r["x_td3_torchrl"]] for r in rows]))
     if "compile" in args.only:
         r = res["compile"] = compile_lever(env, 20 if short else 100)
-        tables.append(md_table("torch.compile of the fused critic loss + backward (CPU ms)",
+        tables.append(md_table("torch.compile of the critic loss + backward (CPU ms)",
                                ["compile s (wall)", "eager ms", "compiled ms", "compiled / eager"],
                                [[r["compile_s"], r["eager_ms"], r["compiled_ms"],
                                  r["compiled_ms"] / r["eager_ms"]]]))

@@ -18,8 +18,7 @@ import torch
 from torchrl.objectives import SoftUpdate
 
 from rgcrl_trl.config import load_config, validate_rgcrl
-from rgcrl_trl.objectives.rgcac import DualVariableStep, RGCACLoss, RGCACOptimizationStepper
-from rgcrl_trl.training import LossSideAttack
+from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
                                 make_mixed_attack, make_trainer, register_standard_hooks, train, cli,
                                 setup_run, trainable)
@@ -53,26 +52,22 @@ def main(overrides=None):
     collector = make_collector(cfg, env, behaviour)
     buffer = make_buffer(cfg, env)
 
-    # 6. optimisers: critic, actor, dual variable; actor + lambda every policy_delay steps
-    #    (the stepper does critic and actor; the dual step of Eq. 26 is a Trainer hook)
+    # 6. optimisers (critic, actor, dual variable) and Algorithm 2's learning step, in order:
+    #    attack -> critic -> (every policy_delay steps) actor -> lambda
     optim_actor = torch.optim.Adam(trainable(loss.actor_network_params), lr=cfg.optim.lr_actor,
                                    fused=True)
     optim_critic = torch.optim.Adam(trainable(loss.qvalue_network_params),
                                     lr=cfg.optim.lr_critic, fused=True)
     optim_lambda = torch.optim.Adam([loss.log_lambda], lr=cfg.rgcac.lr_lambda, fused=True)
-    stepper = RGCACOptimizationStepper(optim_actor, optim_critic,
+    stepper = RGCACOptimizationStepper(optim_actor, optim_critic, optim_lambda, attack=attack,
                                        policy_update_delay=cfg.optim.policy_delay)
-    dual_step = DualVariableStep(loss, stepper, optim_lambda)
 
-    # 7. trainer and hooks: the loss-side attack on the sampled, relabelled batches of the
-    #    actor steps (process_optim_batch), the dual step after them (post_optim)
+    # 7. trainer and hooks (sample + HER relabel before each step, target update after it)
     trainer = make_trainer(cfg, collector, loss, stepper, logger)
-    dual_step.register(trainer)
     evaluation = register_standard_hooks(
         trainer, cfg, eval_env=eval_env, actor=actor, normalizer=normalizer, buffer=buffer,
         target_update=target_update, run_dir=run_dir, logger=logger,
-        modules={"loss": loss, "stepper": stepper, "dual_step": dual_step},
-        optim_batch_ops=[LossSideAttack(attack, every=cfg.optim.policy_delay)])
+        modules={"loss": loss, "stepper": stepper})
 
     # 8. train
     train(trainer)  # stops cleanly on SIGINT / SIGTERM (state.pt, resume=true)

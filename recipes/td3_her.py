@@ -14,10 +14,11 @@ import sys
 from pathlib import Path
 
 import torch
-from torchrl.objectives import SoftUpdate, TD3Loss
+from torchrl.objectives import SoftUpdate
+from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from rgcrl_trl.config import load_config, validate
-from rgcrl_trl.objectives.fused import FusedTD3OptimizationStepper
+from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
                                 make_trainer, register_standard_hooks, setup_run, train, cli,
                                 trainable)
@@ -35,9 +36,10 @@ def main(overrides=None):
     actor, critic, normalizer, behaviour = make_agent(cfg, env)
 
     # 3. loss: clipped double-Q with target policy smoothing (Eq. 14-17), L2 critic loss
-    loss = TD3Loss(actor, critic, action_spec=env.full_action_spec["action"],
-                   num_qvalue_nets=2, policy_noise=cfg.optim.policy_noise,
-                   noise_clip=cfg.optim.noise_clip, loss_function="l2")
+    #    (TorchRL's TD3Loss, its twin critics evaluated as one stacked network)
+    loss = GoalConditionedTD3Loss(actor, critic, action_spec=env.full_action_spec["action"],
+                                  num_qvalue_nets=2, policy_noise=cfg.optim.policy_noise,
+                                  noise_clip=cfg.optim.noise_clip, loss_function="l2")
     loss.make_value_estimator(gamma=cfg.optim.gamma)
     target_update = SoftUpdate(loss, tau=cfg.optim.tau)
 
@@ -50,8 +52,8 @@ def main(overrides=None):
                                    fused=True)
     optim_critic = torch.optim.Adam(trainable(loss.qvalue_network_params),
                                     lr=cfg.optim.lr_critic, fused=True)
-    stepper = FusedTD3OptimizationStepper(optim_actor, optim_critic,  # TD3Loss on weight tensors
-                                          policy_update_delay=cfg.optim.policy_delay)
+    stepper = TD3OptimizationStepper(optim_actor, optim_critic,
+                                     policy_update_delay=cfg.optim.policy_delay)
 
     # 6. trainer and hooks
     trainer = make_trainer(cfg, collector, loss, stepper, logger)

@@ -130,26 +130,40 @@ def _same_value(key: str, saved, current) -> bool:
 def migrate_trainer_state(saved: dict, trainer: Trainer) -> dict:
     """Bring a ``state.pt`` trainer section written by an older rgcrl-trl to today's layout.
 
-    Known change: before the dual step of Eq. 26 became the ``dual_variable_step`` Trainer
-    hook, its optimiser lived in the RGCAC stepper as ``optimizer_lambda``. Anything else
-    missing is reported by name rather than as a ``KeyError`` from inside torchrl.
+    Known change: from 2026-12-07 to 2026-12-16 (up to commit b556c9a) the dual step of
+    Eq. 26 was a ``dual_variable_step`` Trainer hook with its own optimiser state, and the
+    loss-side attack an ``optim_batch_op0`` hook with a call counter; both are back in the
+    RGCAC stepper (``optimizer_lambda``; the counter is the stepper's ``update_counter``).
+    Anything else missing is reported by name rather than as a ``KeyError`` from inside
+    torchrl.
     """
     saved = dict(saved)
     # the keys Trainer.load_state_dict will read (without building a whole state dict)
-    current = {"collector", "loss_module", "state"} | \
-        {k for k in trainer._modules if k != "optimizer"}
+    current = {"collector", "loss_module", "state"} | set(registered_modules(trainer))
     stepper = saved.get("optimization_stepper")
-    if ("dual_variable_step" in current and "dual_variable_step" not in saved
-            and isinstance(stepper, dict) and "optimizer_lambda" in stepper):
+    if ("dual_variable_step" not in current and "dual_variable_step" in saved
+            and isinstance(stepper, dict) and "optimizer_lambda" not in stepper):
         stepper = dict(stepper)
-        saved["dual_variable_step"] = {"optimizer": stepper.pop("optimizer_lambda")}
+        stepper["optimizer_lambda"] = saved.pop("dual_variable_step")["optimizer"]
         saved["optimization_stepper"] = stepper
+        saved.pop("optim_batch_op0", None)   # LossSideAttack's counter: the stepper's own
     missing = sorted(set(current) - set(saved))
     if missing:
         raise ValueError(f"this state.pt has no saved state for {missing} (it was written by a "
                          f"different version of rgcrl-trl or a different recipe); it cannot be "
                          f"resumed with this code")
     return saved
+
+
+#: generators saved under an older name (RunState.restore): new name -> old name
+GENERATOR_ALIASES = {"stepper.attack": "optim_batch_op0.1"}
+
+
+def registered_modules(trainer: Trainer) -> list[str]:
+    """Names of the modules registered on a torchrl Trainer (``register_module``), less its
+    fallback ``optimizer``. TorchRL has no public accessor: this reads ``trainer._modules``,
+    here only."""
+    return [k for k in trainer._modules if k != "optimizer"]
 
 
 def saved_wandb_id(run_dir: str | Path) -> str | None:
@@ -280,7 +294,8 @@ class RunState(TrainerHookBase):
         self.episodes = int(state["episodes"])
         torch.set_rng_state(state["torch_rng"])
         for name, g in self.generators.items():
-            g.set_state(state["generators"][name])
+            saved = state["generators"]
+            g.set_state(saved[name] if name in saved else saved[GENERATOR_ALIASES[name]])
         for name, env in self.envs.items():
             set_env_rng_state(env, state["envs"][name])
         # the collector's env was reset when the collector was built: reset it again, which

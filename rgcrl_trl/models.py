@@ -101,6 +101,18 @@ class InputNormalizer(nn.Module):
         return self.obs(obs), self.goal(goal)
 
 
+def actor_head(mlp_out: torch.Tensor, scale: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``scale * tanh(mlp_out) + bias``: the actor's output squashed into the action box."""
+    return torch.tanh(mlp_out) * scale + bias
+
+
+def critic_input(obs: torch.Tensor, goal: torch.Tensor, action: torch.Tensor,
+                 inv_scale: torch.Tensor) -> torch.Tensor:
+    """``[s, g, a / scale]``: the critic's input (normalised s and g; ``obs`` and ``goal`` may
+    carry a leading critic dimension that ``action`` has too)."""
+    return torch.cat([obs, goal, action * inv_scale], -1)
+
+
 class GoalConditionedActorNet(nn.Module):
     """``a = scale * tanh(MLP([norm(s), norm(g)])) + bias`` (deterministic policy)."""
 
@@ -116,7 +128,7 @@ class GoalConditionedActorNet(nn.Module):
     def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         if self.normalizer is not None:
             obs, goal = self.normalizer(obs, goal)
-        return torch.tanh(self.mlp(torch.cat([obs, goal], -1))) * self.scale + self.bias
+        return actor_head(self.mlp(torch.cat([obs, goal], -1)), self.scale, self.bias)
 
 
 class GoalConditionedCriticNet(nn.Module):
@@ -133,7 +145,7 @@ class GoalConditionedCriticNet(nn.Module):
     def forward(self, obs: torch.Tensor, goal: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         if self.normalizer is not None:
             obs, goal = self.normalizer(obs, goal)
-        return self.mlp(torch.cat([obs, goal, action * self.inv_scale], -1))
+        return self.mlp(critic_input(obs, goal, action, self.inv_scale))
 
 
 def _dims(env, obs_key, goal_key, action_key):
@@ -259,3 +271,38 @@ def make_sac_actor(env, normalizer=None, *, hidden=HIDDEN, scale_lb: float = 0.1
         spec=env.full_action_spec[action_key], distribution_class=TanhNormal,
         distribution_kwargs={"low": low, "high": high, "tanh_loc": False},
         default_interaction_type=ExplorationType.RANDOM)
+
+
+# ------------------------------------------------------------------ stacked (twin) critics
+# TorchRL's TD3Loss keeps its num_qvalue_nets critics as one parameter TensorDict whose
+# tensors carry a leading critic dimension ([Z, out, in] weights) and evaluates them with a
+# vmap over the TensorDict module. On the project's Linear/ReLU MLPs the same values are one
+# batched matrix product per layer on those stacked tensors (``baddbmm``), with no TensorDict
+# built per call: the losses in rgcrl_trl.objectives call these two functions.
+def mlp_weights(params: TensorDictBase, mlp: nn.Module, prefix: tuple = ()) -> list | None:
+    """``[(weight, bias, relu_after), ...]`` of a ``Linear``/``ReLU`` Sequential (torchrl's
+    ``MLP``), the tensors read from ``params`` under ``prefix`` (so the optimiser's own
+    tensors, stacked or not); ``None`` if the MLP holds any other layer."""
+    layers: list[list] = []
+    for name, m in mlp.named_children():
+        if isinstance(m, nn.Linear) and m.bias is not None:
+            layers.append([params.get((*prefix, name, "weight")),
+                           params.get((*prefix, name, "bias")), False])
+        elif isinstance(m, nn.ReLU) and layers and not layers[-1][2]:
+            layers[-1][2] = True
+        else:
+            return None
+    return [tuple(layer) for layer in layers] or None
+
+
+def mlp_apply(x: torch.Tensor, layers) -> torch.Tensor:
+    """The MLP of :func:`mlp_weights` on ``x``: ``[B, in]`` with ``[out, in]`` weights, or
+    ``[Z, B, in] -> [Z, B, out]`` with stacked ``[Z, out, in]`` ones (all Z critics at once)."""
+    for w, b, relu in layers:
+        if w.dim() == 2:
+            x = torch.addmm(b, x, w.t())           # what F.linear runs for a 2-D input
+        else:
+            x = torch.baddbmm(b.unsqueeze(-2), x, w.transpose(-1, -2))
+        if relu:
+            x = torch.relu(x)
+    return x

@@ -13,7 +13,7 @@ from torchrl.collectors import Collector
 from torchrl.trainers import TargetNetUpdaterHook, Trainer
 
 from rgcrl_trl.checkpointing import (CHECKPOINT_FILE, STATE_FILE, RunState, lock_run_dir,
-                                    release_run_locks, saved_wandb_id)
+                                    registered_modules, release_run_locks, saved_wandb_id)
 from rgcrl_trl.config import ConfigError
 from rgcrl_trl.envs import goal_reward_fn, make_env
 from rgcrl_trl.evaluate import evaluate_policy
@@ -126,6 +126,9 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
     NormalizerHook(normalizer).register(trainer)
     EpisodeReplay(buffer).register(trainer)
     generators = {}
+    stepper_attack = getattr(modules.get("stepper"), "attack", None)   # RGCRL's loss-side attack
+    if isinstance(getattr(stepper_attack, "generator", None), torch.Generator):
+        generators["stepper.attack"] = stepper_attack.generator
     for i, op in enumerate(optim_batch_ops):
         trainer.register_op("process_optim_batch", op)
         if hasattr(op, "state_dict"):
@@ -166,7 +169,7 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
     )
     final.register(trainer)
     evaluation.final_artifacts, evaluation.run_state = final, run_state
-    if "stepper" in modules and "optimization_stepper" not in trainer._modules:
+    if "stepper" in modules and "optimization_stepper" not in registered_modules(trainer):
         trainer.register_module("optimization_stepper", modules["stepper"])
     if cfg.resume:
         run_state.restore()

@@ -2,11 +2,11 @@
 
 * every collected episode: each floating-point entry (observations, goals, rewards, actions)
   must be finite, else :class:`NonFiniteError` names the key, the episode and the env step;
-* every loss term (a forward hook on the loss module): ``loss_*`` must be finite;
+* every loss term the optimisation stepper asks the trainer for (``trainer.compute_loss``,
+  which TorchRL's steppers and ours call for the whole loss or for a sub-loss such as
+  ``value_loss``): the ``loss_*`` entries, or the sub-loss, must be finite;
 * every gradient (a step pre-hook on each optimiser): all gradients must be finite before
-  the optimiser moves the parameters. The fused steppers compute their losses without the
-  loss module's forward, so there the loss hook does not run; they keep the step's losses
-  in ``last_losses``, and the gradient error names the non-finite ones.
+  the optimiser moves the parameters.
 
 ``mode="raise"`` (default) raises :class:`NonFiniteError` naming the component (the loss
 term or the optimiser and its parameter) and the learning step. ``mode="skip"`` drops that
@@ -46,8 +46,9 @@ class NonFiniteGuard(TrainerHookBase):
         self.optimizers = optimizers
         self.trainer: Trainer | None = None
         self.skipped = 0
-        self._bad_loss: str | None = None  # set by the loss hook, read by the optimiser hooks
-        self._handles = [loss_module.register_forward_hook(self._check_loss)]
+        self._bad_loss: str | None = None  # set by the loss check, read by the optimiser hooks
+        self.loss_name = type(loss_module).__name__
+        self._handles = []
         for name, opt in optimizers.items():
             self._handles.append(opt.register_step_pre_hook(self._make_grad_check(name)))
         # parameter names for the messages: the loss module's, else "group<i>.param<j>"
@@ -76,14 +77,21 @@ class NonFiniteGuard(TrainerHookBase):
                         f"of the episode starting at env step {frames} (the env returned NaN/inf)")
         return batch
 
-    def _check_loss(self, module, args, output) -> None:
+    def check_loss(self, output, method: str | None = None) -> None:
+        """A loss output (the loss's TensorDict, or a sub-loss's ``(loss, metadata)``) must be
+        finite: raise, or in ``skip`` mode mark the step so that its optimiser step is dropped."""
         self._bad_loss = None
-        if not isinstance(output, TensorDictBase):
+        if isinstance(output, TensorDictBase):
+            terms = {k: v for k, v in output.items()
+                     if isinstance(k, str) and k.startswith("loss_")}
+        elif isinstance(output, tuple) and output and isinstance(output[0], torch.Tensor):
+            terms = {f"{method}()": output[0]}
+        else:
             return
-        for key, value in output.items():
-            if isinstance(key, str) and key.startswith("loss_") and not torch.isfinite(value).all():
+        for key, value in terms.items():
+            if not torch.isfinite(value).all():
                 msg = f"non-finite {key}={value.detach().flatten()[:4].tolist()} from " \
-                      f"{type(module).__name__}{self._where()}"
+                      f"{self.loss_name}{self._where()}"
                 if self.mode == "raise":
                     raise NonFiniteError(msg)
                 self._bad_loss = msg
@@ -102,19 +110,10 @@ class NonFiniteGuard(TrainerHookBase):
                 return
             if self.mode == "raise":
                 raise NonFiniteError(f"non-finite gradient of {bad_param} in optimiser "
-                                     f"{opt_name!r}{self._where()}{self._bad_step_losses()}")
+                                     f"{opt_name!r}{self._where()}")
             self.skipped += 1
             optimizer.zero_grad(set_to_none=True)  # Adam skips parameters without gradients
         return check
-
-    def _bad_step_losses(self) -> str:
-        """The non-finite loss terms of the current step, from a stepper that computes its
-        losses without calling the loss module (``last_losses``: the fused steppers)."""
-        stepper = getattr(self.trainer, "optimization_stepper", None)
-        losses = getattr(stepper, "last_losses", None) or {}
-        bad = [f"{k}={float(v.flatten()[0])}" for k, v in losses.items()
-               if not torch.isfinite(v).all()]
-        return f"; non-finite loss terms of this step: {', '.join(bad)}" if bad else ""
 
     def state_dict(self) -> dict[str, Any]:
         return {"skipped": self.skipped}
@@ -123,9 +122,21 @@ class NonFiniteGuard(TrainerHookBase):
         self.skipped = int(state_dict["skipped"])
 
     def register(self, trainer: Trainer, name: str = "nonfinite_guard"):
+        """Checks the trainer's collected batches (``batch_process``) and every loss its
+        stepper computes: ``trainer.compute_loss`` (TorchRL's public entry point for a
+        stepper's losses) is wrapped, on this trainer only, to pass its output to
+        :meth:`check_loss`."""
         self.trainer = trainer
         trainer.register_op("batch_process", self.check_batch)
         trainer.register_module(name, self)
+        compute_loss = trainer.compute_loss
+
+        def checked_compute_loss(sub_batch, method=None):
+            output = compute_loss(sub_batch, method)
+            self.check_loss(output, method)
+            return output
+
+        trainer.compute_loss = checked_compute_loss
 
 
 def _named_params(optimizer: torch.optim.Optimizer):

@@ -330,39 +330,6 @@ def cfg_to_dict(cfg) -> dict:
     return OmegaConf.to_container(cfg, resolve=True)
 
 
-class LossSideAttack(TrainerHookBase):
-    """``process_optim_batch``: runs a loss-side attack on the sampled (HER-relabelled) batch.
-
-    Only the learning steps that update the actor read the perturbed observation (the critic
-    never does), so with ``every = policy_delay`` the attack runs on exactly those steps, in
-    step with :class:`~rgcrl_trl.objectives.rgcac.RGCACOptimizationStepper` (both count
-    calls from 0; the attack runs when ``count % every == 0``), and other batches pass
-    through unchanged.
-    """
-
-    def __init__(self, attack, every: int = 1):
-        if not (isinstance(every, int) and every >= 1):
-            raise ValueError(f"every must be an int >= 1, got {every!r}")
-        self.attack, self.every = attack, every
-        self.count = 0
-
-    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
-        self.count += 1
-        if self.count % self.every:
-            return batch
-        return self.attack(batch)
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"count": self.count}
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self.count = int(state_dict["count"])
-
-    def register(self, trainer: Trainer, name: str = "loss_side_attack"):
-        trainer.register_op("process_optim_batch", self)
-        trainer.register_module(name, self)
-
-
 class SummedLossStepper(OptimizationStepper):
     """One optimiser step on the sum of a loss's ``loss_*`` entries, with its own optimiser.
 

@@ -124,22 +124,28 @@ class _Loss(torch.nn.Module):
 
 
 def _guarded(mode):
+    """``(compute_loss, loss, optimiser, guard)``: a trainer's loss entry point as the guard
+    wraps it, and the loss module."""
     loss = _Loss()
     opt = torch.optim.Adam(loss.parameters(), lr=0.1)
     guard = NonFiniteGuard(loss, {"optim_critic": opt}, mode=mode)
-    guard.trainer = SimpleNamespace(_optim_count=41, collected_frames=2050)
-    return loss, opt, guard
+    trainer = SimpleNamespace(_optim_count=41, collected_frames=2050, _modules={},
+                              register_op=lambda *a: None,
+                              register_module=lambda *a: None,
+                              compute_loss=lambda td, method=None: loss(td))
+    guard.register(trainer)
+    return trainer.compute_loss, loss, opt, guard
 
 
 def test_nonfinite_loss_raises_naming_term_and_step():
-    loss, _, _ = _guarded("raise")
+    compute, _, _, _ = _guarded("raise")
     with pytest.raises(NonFiniteError, match=r"loss_critic.*_Loss at learning step 41 \(env step 2050\)"):
-        loss(torch.tensor([1.0, float("nan")]))
+        compute(torch.tensor([1.0, float("nan")]))
 
 
 def test_nonfinite_gradient_raises_naming_optimiser_and_parameter():
-    loss, opt, _ = _guarded("raise")
-    out = loss(torch.tensor([1.0, 2.0]))["loss_critic"]
+    compute, loss, opt, _ = _guarded("raise")
+    out = compute(torch.tensor([1.0, 2.0]))["loss_critic"]
     out.backward()
     loss.w.grad[1] = float("inf")
     with pytest.raises(NonFiniteError, match=r"gradient of w .*'optim_critic' at learning step 41"):
@@ -147,19 +153,19 @@ def test_nonfinite_gradient_raises_naming_optimiser_and_parameter():
 
 
 def test_skip_mode_drops_the_step_and_counts_it():
-    loss, opt, guard = _guarded("skip")
-    loss(torch.tensor([1.0, float("nan")]))["loss_critic"].backward()
+    compute, loss, opt, guard = _guarded("skip")
+    compute(torch.tensor([1.0, float("nan")]))["loss_critic"].backward()
     before = loss.w.detach().clone()
     opt.step()
     assert torch.equal(loss.w.detach(), before) and guard.skipped == 1
     opt.zero_grad()
-    loss(torch.tensor([1.0, 2.0]))["loss_critic"].backward()
+    compute(torch.tensor([1.0, 2.0]))["loss_critic"].backward()
     opt.step()  # finite: the step happens
     assert not torch.equal(loss.w.detach(), before) and guard.skipped == 1
 
 
 def test_nonfinite_observation_names_the_key():
-    _, _, guard = _guarded("skip")  # observations always raise
+    _, _, _, guard = _guarded("skip")  # observations always raise
     batch = TensorDict({"observation": torch.zeros(50, 6), ("next", "reward"): torch.zeros(50, 1)},
                        [50])
     guard.check_batch(batch)
@@ -255,18 +261,16 @@ def test_every_recipe_resumes_exactly(recipe, tmp_path):
 
 @pytest.mark.parametrize("recipe", ["rgcrl", "td3_her"])
 def test_recipe_stops_on_a_nan_reward_before_any_parameter_moves(recipe, tmp_path, monkeypatch):
-    """A NaN reinjected through the HER reward reaches the (fused) critic step: the run stops
-    at learning step 1 naming the optimiser, the parameter and the loss term, and writes no
+    """A NaN reinjected through the HER reward reaches the critic loss: the run stops at
+    learning step 1 naming the loss term, before any optimiser step, and writes no
     artifacts."""
     import rgcrl_trl.envs as envs
 
     forward = envs.GoalReward.forward
     monkeypatch.setattr(envs.GoalReward, "forward",
                         lambda self, *a, **k: forward(self, *a, **k) * float("nan"))
-    with pytest.raises(NonFiniteError, match=r"gradient of qvalue_network_params\..* in optimiser "
-                                             r"'optimizer_critic' at learning step 1 \(env step 50\)"
-                                             r"; non-finite loss terms of this step: "
-                                             r"loss_qvalue=nan$"):
+    with pytest.raises(NonFiniteError, match=r"^non-finite value_loss\(\)=\[nan\] from "
+                                             r"\w+Loss at learning step 1 \(env step 50\)$"):
         load_recipe(recipe).main([*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}",
                                    "logger.exp_name=run"])
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
@@ -286,16 +290,17 @@ def test_state_holds_only_the_filled_episodes(tmp_path):
 def test_old_state_layout_is_migrated_and_unknown_gaps_are_named():
     from rgcrl_trl.checkpointing import migrate_trainer_state
 
-    trainer = SimpleNamespace(_modules={"optimization_stepper": None,
-                                        "dual_variable_step": None})
+    trainer = SimpleNamespace(_modules={"optimization_stepper": None})
     lam = {"state": {}, "param_groups": [{"lr": 1e-3}]}
-    # before the dual step was a Trainer hook its optimiser was the stepper's optimizer_lambda
+    # b556c9a and before: the dual step was a Trainer hook with its own optimiser state, the
+    # loss-side attack a hook with a counter; both are the RGCAC stepper's now
     old = {"collector": {}, "loss_module": {}, "state": {},
-           "optimization_stepper": {"update_counter": 7, "optimizer_lambda": lam}}
+           "optimization_stepper": {"update_counter": 7},
+           "dual_variable_step": {"optimizer": lam}, "optim_batch_op0": {"count": 7}}
     new = migrate_trainer_state(old, trainer)
-    assert new["dual_variable_step"] == {"optimizer": lam}
-    assert new["optimization_stepper"] == {"update_counter": 7}
-    assert "optimizer_lambda" in old["optimization_stepper"]  # the loaded dict is not mutated
+    assert new["optimization_stepper"] == {"update_counter": 7, "optimizer_lambda": lam}
+    assert "dual_variable_step" not in new and "optim_batch_op0" not in new
+    assert "optimizer_lambda" not in old["optimization_stepper"]  # the loaded dict is not mutated
     trainer._modules["replay_buffer"] = None
     with pytest.raises(ValueError, match=r"no saved state for \['replay_buffer'\]"):
         migrate_trainer_state(old, trainer)

@@ -142,8 +142,12 @@ def test_stepper_updates_critic_every_step_actor_and_lambda_every_second(env):
     opt_l = torch.optim.Adam([loss.log_lambda], lr=1e-3)
     stepper = RGCACOptimizationStepper(opt_a, opt_c, opt_l, policy_update_delay=2)
 
-    class _T:
-        loss_module = loss
+    class _T:   # what the stepper reads from a torchrl Trainer
+        loss_module, clip_norm, clip_grad_norm = loss, None, True
+
+        @staticmethod
+        def compute_loss(td, method):
+            return getattr(loss, method)(td)
     td = batch(env, perturb=5.0)
     actor0 = loss.actor_network_params.clone()
     lam0 = loss.lambda_.item()
@@ -156,39 +160,6 @@ def test_stepper_updates_critic_every_step_actor_and_lambda_every_second(env):
                            actor0["module", "mlp", "0", "weight"])
     assert loss.lambda_.item() > lam0  # f > beta: lambda rises
     assert set(out1.keys()) == set(out2.keys())
-
-
-def test_dual_step_hook_equals_the_in_stepper_dual_step(env):
-    """The recipe's DualVariableStep (a post_optim Trainer hook) moves lambda exactly as the
-    stepper's own dual step, and only after actor steps."""
-    from rgcrl_trl.objectives.rgcac import DualVariableStep
-
-    class _T:
-        pass
-
-    params = []
-    for hook in (False, True):
-        torch.manual_seed(0)
-        loss = make_loss(env)
-        opt_a = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-3)
-        opt_c = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=1e-3)
-        opt_l = torch.optim.Adam([loss.log_lambda], lr=1e-2)
-        stepper = RGCACOptimizationStepper(opt_a, opt_c, None if hook else opt_l,
-                                           policy_update_delay=2)
-        dual = DualVariableStep(loss, stepper, opt_l) if hook else None
-        _T.loss_module = loss
-        lambdas = []
-        for i in range(4):
-            stepper.step(_T, batch(env, perturb=5.0))
-            if dual is not None:
-                dual()
-            lambdas.append(loss.lambda_.item())
-        assert lambdas[0] == 1.0 and lambdas[1] > 1.0 and lambdas[2] == lambdas[1]
-        params.append(loss.state_dict())
-    for key in params[0]:
-        assert torch.equal(params[0][key], params[1][key]), key
-    with pytest.raises(ValueError, match="optimizer_lambda"):
-        DualVariableStep(loss, RGCACOptimizationStepper(opt_a, opt_c, opt_l), opt_l)
 
 
 def test_bad_arguments(env):

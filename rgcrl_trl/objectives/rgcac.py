@@ -21,8 +21,10 @@ written by a loss-side attack from :mod:`rgcrl_trl.attacks` on the HER-relabelle
 the perturbed policy trajectories use hindsight goals, Eq. 10-11). The loss does not run the
 attack itself, and the critics never see perturbed observations.
 
-The policy-update delay is the stepper's choice (:class:`RGCACOptimizationStepper`,
-default 2 as in TD3): the actor and lambda are updated together, every ``delay`` critic steps.
+Algorithm 2's learning step, in order, is :meth:`RGCACOptimizationStepper.step`: (the batch
+was sampled and HER-relabelled by the replay buffer) the loss-side attack, the critic step,
+then every ``policy_update_delay`` steps (2, as in TD3) the actor step and the dual step on
+that actor step's f; the target update (Eq. 18) follows as the trainer's ``post_optim`` hook.
 
 Example:
     >>> loss = RGCACLoss(actor, critic, action_spec=env.full_action_spec["action"], beta=0.1)
@@ -41,13 +43,12 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.objectives import TD3Loss
-from torchrl.trainers import TrainerHookBase
+from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
-from .fused import FusedTD3, FusedTD3OptimizationStepper, Unsupported, _detached
+from .td3 import GoalConditionedTD3Loss
 
 
-class RGCACLoss(TD3Loss):
+class RGCACLoss(GoalConditionedTD3Loss):
     """TD3's twin critics + the robust actor objective and its dual variable (module doc).
 
     Args:
@@ -59,7 +60,7 @@ class RGCACLoss(TD3Loss):
     """
 
     @dataclass
-    class _AcceptedKeys(TD3Loss._AcceptedKeys):
+    class _AcceptedKeys(GoalConditionedTD3Loss._AcceptedKeys):
         """Keys of TD3Loss plus:
 
         Attributes:
@@ -86,6 +87,9 @@ class RGCACLoss(TD3Loss):
                 f"{lambda_min!r}, {lambda_init!r}, {lambda_max!r}")
         super().__init__(actor_network, qvalue_network, loss_function=loss_function,
                          **td3_kwargs)
+        if self.tensor_keys.observation != self.obs_key:
+            raise ValueError(f"RGCACLoss: the observation key {self.tensor_keys.observation!r} "
+                             f"is not the actor's first in_key {self.obs_key!r}")
         self.beta = float(beta)
         self.log_lambda = nn.Parameter(torch.tensor(math.log(lambda_init)))
         self.register_buffer("min_log_lambda", torch.tensor(math.log(lambda_min)))
@@ -102,38 +106,40 @@ class RGCACLoss(TD3Loss):
         super()._set_in_keys()
         self._in_keys = list(set(self._in_keys) | {self.tensor_keys.perturbed_observation})
 
-    def _actor(self, tensordict: TensorDictBase) -> torch.Tensor:
-        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            out = self.actor_network(tensordict.select(*self.actor_network.in_keys, strict=False))
-        return out.get(self.tensor_keys.action)
+    def _perturbed(self, tensordict: TensorDictBase) -> torch.Tensor:
+        key = self.tensor_keys.perturbed_observation
+        perturbed = tensordict.get(key, None)
+        if perturbed is None:
+            raise KeyError(
+                f"RGCACLoss: the batch has no perturbed observation under {key!r}; run a "
+                f"loss-side attack on the batch first (or set_keys(perturbed_observation=...))")
+        return perturbed
+
+    def _divergence(self, obs, obs_perturbed, goal) -> tuple[torch.Tensor, torch.Tensor]:
+        # the clean and the perturbed observation go through the actor as one batch of 2B
+        both = self.policy(torch.cat([obs, obs_perturbed]), torch.cat([goal, goal]))
+        action, action_perturbed = both.chunk(2)
+        return action, torch.linalg.vector_norm(action - action_perturbed, dim=-1)   # Eq. 4
+
+    def _inputs(self, tensordict: TensorDictBase):
+        """Normalised ``(s, s~, g)`` of the batch."""
+        obs, goal = self.normalize(tensordict.get(self.obs_key), tensordict.get(self.goal_key))
+        obs_perturbed, _ = self.normalize(self._perturbed(tensordict), tensordict.get(self.goal_key))
+        return obs, obs_perturbed, goal
 
     def policy_divergence(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """``(pi(s||g), f)`` with ``f = ||pi(s||g) - pi(s~||g)||_2`` per sample (Eq. 4)."""
-        keys = self.tensor_keys
-        if keys.perturbed_observation not in tensordict.keys(True):
-            raise KeyError(
-                f"RGCACLoss: the batch has no perturbed observation under "
-                f"{keys.perturbed_observation!r}; run a loss-side attack on the batch first "
-                f"(or set_keys(perturbed_observation=...))")
-        action = self._actor(tensordict)
-        perturbed = tensordict.select(*self.actor_network.in_keys, strict=False).clone(False)
-        perturbed.set(keys.observation, tensordict.get(keys.perturbed_observation))
-        action_perturbed = self._actor(perturbed)
-        f = torch.linalg.vector_norm(action - action_perturbed, dim=-1)  # Eq. 4
-        return action, f
+        return self._divergence(*self._inputs(tensordict))
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        action, f = self.policy_divergence(tensordict)
-        q_in = tensordict.select(*self.qvalue_network.in_keys, strict=False).clone(False)
-        q_in.set(self.tensor_keys.action, action)
-        q = self._vmap_qvalue_network00(
-            q_in.expand(self.num_qvalue_nets, *q_in.batch_size),
-            self._cached_detach_qvalue_network_params,
-        ).get(self.tensor_keys.state_action_value).squeeze(-1)
-        q_avg = q.mean(0)                                      # Eq. 24
-        loss_actor = (-q_avg + self.lambda_ * f).mean()        # -J_a, Eq. 25
-        metadata = {"f": f.detach(), "state_action_value_actor": q.detach()}
-        return loss_actor, metadata
+        """``-J_a`` (Eq. 25): ``-Q~(s, pi(s||g), g) + lambda * f`` reduced over the batch,
+        with ``Q~`` the mean of the twin critics (Eq. 24), detached."""
+        obs, obs_perturbed, goal = self._inputs(tensordict)
+        action, f = self._divergence(obs, obs_perturbed, goal)                  # Eq. 4
+        q = self.q_values(obs, goal, action, detach=True)                       # [Z, B]
+        q_avg = q.mean(0)                                                       # Eq. 24
+        loss_actor = self._reduce(-q_avg + self.lambda_ * f, tensordict)       # -J_a, Eq. 25
+        return loss_actor, {"f": f.detach(), "state_action_value_actor": q.detach()}
 
     def lambda_loss_from_f(self, f: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """Eq. 26 as ``log_lambda * (beta - mean f)`` with ``f`` detached."""
@@ -142,6 +148,7 @@ class RGCACLoss(TD3Loss):
         return loss_lambda, {"f_mean": f_mean}
 
     def lambda_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """Eq. 26 on the batch's f (computed without gradient)."""
         with torch.no_grad():
             _, f = self.policy_divergence(tensordict)
         return self.lambda_loss_from_f(f)
@@ -164,152 +171,73 @@ class RGCACLoss(TD3Loss):
         }, [])
 
 
-class RGCACOptimizationStepper(FusedTD3OptimizationStepper):
-    """Algorithm 2, lines 15-17: critic step every call; actor and lambda steps every
-    ``policy_update_delay`` calls (the dual step reuses the f computed by the actor step).
+class RGCACOptimizationStepper(TD3OptimizationStepper):
+    """One learning step of Algorithm 2 (lines 9-17), in the order the paper gives it.
 
-    The dual step (Eq. 26) is done here when ``optimizer_lambda`` is given; with
-    ``optimizer_lambda=None`` the stepper only keeps the actor step's f for a
-    :class:`DualVariableStep` Trainer hook (what the RGCRL recipe does). Both give the same
-    parameters (tested).
+    ``step(trainer, batch)`` on a sampled, HER-relabelled batch:
 
-    ``fused`` (``"auto"`` by default) computes the same losses on the loss's weight tensors
-    (:mod:`rgcrl_trl.objectives.fused`: batched twin critics, inputs normalised once, the
-    clean and perturbed actor passes in one batch) when the loss's networks are the
-    project's; ``False`` always runs the loss's TensorDict methods. Both give the same
-    numbers up to float rounding (``tests/test_fused.py``).
+    1. the loss-side attack writes ``s~`` (Eq. 3, 11) on the batches whose actor is updated
+       (the critic never reads ``s~``); with ``attack=None`` the batch must carry it;
+    2. critic step on ``loss.value_loss`` (Eq. 14-17);
+    3. every ``policy_update_delay`` steps: actor step on ``loss.actor_loss`` (Eq. 24-25),
+       then the dual step (Eq. 26) on that actor step's f.
+
+    The target update (Eq. 18) is the trainer's ``post_optim`` hook (``SoftUpdate``).
+    Gradient clipping (the trainer's ``clip_norm``) and priority updates are TorchRL's
+    ``TD3OptimizationStepper``'s. Its ``state_dict`` adds the dual optimiser's state.
     """
 
-    def __init__(self, optimizer_actor, optimizer_critic, optimizer_lambda=None, *,
-                 policy_update_delay: int = 2, zero_grad_set_to_none: bool = True,
-                 fused="auto"):
+    def __init__(self, optimizer_actor, optimizer_critic, optimizer_lambda, *, attack=None,
+                 policy_update_delay: int = 2, zero_grad_set_to_none: bool = True):
         super().__init__(optimizer_actor, optimizer_critic,
                          policy_update_delay=policy_update_delay,
-                         zero_grad_set_to_none=zero_grad_set_to_none, fused=fused)
+                         zero_grad_set_to_none=zero_grad_set_to_none)
         self.optimizer_lambda = optimizer_lambda
+        self.attack = attack
         self._last_actor_metrics: dict = {}  # reported on critic-only steps (stable keys)
-        self.pending_f: torch.Tensor | None = None  # the last actor step's f, for the hook
 
     def state_dict(self) -> dict:
-        sd = super().state_dict()
-        if self.optimizer_lambda is not None:
-            sd["optimizer_lambda"] = self.optimizer_lambda.state_dict()
-        return sd
+        return {**super().state_dict(), "optimizer_lambda": self.optimizer_lambda.state_dict()}
 
     def load_state_dict(self, state_dict: dict) -> None:
         super().load_state_dict(state_dict)
-        if self.optimizer_lambda is not None:
-            self.optimizer_lambda.load_state_dict(state_dict["optimizer_lambda"])
+        self.optimizer_lambda.load_state_dict(state_dict["optimizer_lambda"])
 
-    def core(self, loss) -> FusedTD3 | None:
-        core = super().core(loss)
-        if core is not None and loss.tensor_keys.observation != core.obs_key:
-            if self.fused is True:
-                raise Unsupported("fused path: RGCACLoss's observation key is not the actor's")
-            self._core = core = None
-        return core
+    def _descend(self, trainer, loss: torch.Tensor, optimizer, clip: bool = True) -> None:
+        loss.backward()
+        params = list(self._params(optimizer))
+        if clip and trainer.clip_norm is not None:
+            if trainer.clip_grad_norm:
+                torch.nn.utils.clip_grad_norm_(params, trainer.clip_norm)
+            else:
+                torch.nn.utils.clip_grad_value_(params, trainer.clip_norm)
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=self.zero_grad_set_to_none)
 
     def step(self, trainer, sub_batch: TensorDictBase) -> TensorDictBase:
         loss = trainer.loss_module
-        core = self.core(loss)
-        fused = core is not None and core.supports(sub_batch)
         self._update_counter += 1
-        none = self.zero_grad_set_to_none
-        if fused:
-            obs_n, goal_n = core.inputs(sub_batch)
-            q_loss, current, _ = core.value_loss(sub_batch, obs_n, goal_n)  # Eq. 14
-            pred_value = current.detach().mean()
-        else:
-            q_loss, q_meta = loss.value_loss(sub_batch)                      # Eq. 14
-            pred_value = q_meta["pred_value"].mean()
-        # neither path calls the loss module's forward: NonFiniteGuard names a non-finite
-        # loss term from these
-        self.last_losses = {"loss_qvalue": q_loss.detach()}
-        q_loss.backward()
-        self.optimizer_critic.step()
-        self.optimizer_critic.zero_grad(set_to_none=none)
-        out = {"loss_qvalue": q_loss.detach(), "pred_value": pred_value}
-        if self._update_counter % self.policy_update_delay == 0:
-            if fused:
-                actor_loss, actor_meta = fused_actor_loss(core, loss, sub_batch, obs_n, goal_n)
-            else:
-                actor_loss, actor_meta = loss.actor_loss(sub_batch)       # Eq. 25
-            self.last_losses["loss_actor"] = actor_loss.detach()
-            actor_loss.backward()
-            self.optimizer_actor.step()
-            self.optimizer_actor.zero_grad(set_to_none=none)
-            f = actor_meta["f"].detach()
-            lambda_loss, lambda_meta = loss.lambda_loss_from_f(f)  # Eq. 26
-            if self.optimizer_lambda is not None:
-                lambda_loss.backward()
-                self.optimizer_lambda.step()
-                self.optimizer_lambda.zero_grad(set_to_none=none)
-            else:
-                self.pending_f = f  # DualVariableStep steps lambda after this learning step
+        update_actor = self._update_counter % self.policy_update_delay == 0
+        if update_actor and self.attack is not None:
+            sub_batch = self.attack(sub_batch)                          # Eq. 3, 11: s~
+        q_loss, q_meta = trainer.compute_loss(sub_batch, method="value_loss")   # Eq. 14
+        self._descend(trainer, q_loss, self.optimizer_critic)
+        if update_actor:
+            actor_loss, actor_meta = trainer.compute_loss(sub_batch, method="actor_loss")
+            self._descend(trainer, actor_loss, self.optimizer_actor)     # Eq. 25
+            lambda_loss, lambda_meta = loss.lambda_loss_from_f(actor_meta["f"])
+            self._descend(trainer, lambda_loss, self.optimizer_lambda, clip=False)  # Eq. 26
             self._last_actor_metrics = {
                 "loss_actor": actor_loss.detach(), "loss_lambda": lambda_loss.detach(),
                 "f_mean": lambda_meta["f_mean"],
                 "q_actor": actor_meta["state_action_value_actor"].mean()}
+        replay_buffer = getattr(trainer, "replay_buffer", None)
+        if replay_buffer is not None and hasattr(replay_buffer, "update_tensordict_priority"):
+            sub_batch.set(loss.tensor_keys.priority, q_meta["td_error"].detach().max(0)[0])
+            replay_buffer.update_tensordict_priority(sub_batch)
+        out = {"loss_qvalue": q_loss.detach(), "pred_value": q_meta["pred_value"].mean()}
         zero = torch.zeros(())  # before the first actor step only
         for key in ("loss_actor", "loss_lambda", "f_mean", "q_actor"):
             out[key] = self._last_actor_metrics.get(key, zero)
         out["lambda"] = loss.lambda_
         return TensorDict(out, [])
-
-
-def fused_actor_loss(core: FusedTD3, loss: RGCACLoss, batch: TensorDictBase, obs_n, goal_n):
-    """:meth:`RGCACLoss.actor_loss` on the weight tensors (Eq. 4, 24, 25); the clean and the
-    perturbed observation go through the actor as one batch of ``2B``."""
-    key = loss.tensor_keys.perturbed_observation
-    perturbed = batch.get(key, None)
-    if perturbed is None:
-        raise KeyError(f"RGCACLoss: the batch has no perturbed observation under {key!r}; run "
-                       f"a loss-side attack on the batch first "
-                       f"(or set_keys(perturbed_observation=...))")
-    obs_p_n = core.normalize_obs(perturbed)
-    both = core.pi(core.actor, core.scale, core.bias, torch.cat([obs_n, obs_p_n]),
-                   torch.cat([goal_n, goal_n]))
-    action, action_perturbed = both.chunk(2)
-    f = torch.linalg.vector_norm(action - action_perturbed, dim=-1)         # Eq. 4
-    q = core.q(_detached(core.critic), core.inv_scale, obs_n, goal_n, action)  # [Z, B]
-    q_avg = q.mean(0)                                                      # Eq. 24
-    loss_actor = (-q_avg + loss.lambda_ * f).mean()                        # -J_a, Eq. 25
-    return loss_actor, {"f": f.detach(), "state_action_value_actor": q.detach()}
-
-
-class DualVariableStep(TrainerHookBase):
-    """Trainer hook: the dual step of Eq. 26 after each learning step that updated the actor.
-
-    Registered on ``post_optim``; reads the f of that actor step from the
-    :class:`RGCACOptimizationStepper` (built with ``optimizer_lambda=None``), minimises
-    ``log_lambda * (beta - mean f)`` with ``optimizer`` (lr ``l_lambda``), and does nothing
-    after critic-only steps. Its optimiser state is checkpointed with the trainer.
-    """
-
-    def __init__(self, loss: RGCACLoss, stepper: RGCACOptimizationStepper,
-                 optimizer: torch.optim.Optimizer, zero_grad_set_to_none: bool = True):
-        if stepper.optimizer_lambda is not None:
-            raise ValueError("the stepper already steps lambda (optimizer_lambda is set): "
-                             "build it with optimizer_lambda=None to use DualVariableStep")
-        self.loss, self.stepper, self.optimizer = loss, stepper, optimizer
-        self.zero_grad_set_to_none = zero_grad_set_to_none
-
-    def __call__(self) -> None:
-        f, self.stepper.pending_f = self.stepper.pending_f, None
-        if f is None:
-            return
-        lambda_loss, _ = self.loss.lambda_loss_from_f(f)  # Eq. 26
-        lambda_loss.backward()
-        self.optimizer.step()
-        self.optimizer.zero_grad(set_to_none=self.zero_grad_set_to_none)
-
-    def state_dict(self) -> dict:
-        return {"optimizer": self.optimizer.state_dict()}
-
-    def load_state_dict(self, state_dict: dict) -> None:
-        self.optimizer.load_state_dict(state_dict["optimizer"])
-
-    def register(self, trainer, name: str = "dual_variable_step"):
-        trainer.register_op("post_optim", self)
-        trainer.register_module(name, self)
-
