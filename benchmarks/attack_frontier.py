@@ -37,7 +37,8 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from rgcrl_trl.attacks import make_attack
-from rgcrl_trl.attacks.measure import collect_states, load_policy
+from rgcrl_trl.attacks.measure import collect_states
+from rgcrl_trl.checkpointing import load_policy
 from rgcrl_trl.attacks.vertex import VertexAttack
 from rgcrl_trl.config import load_config
 from rgcrl_trl.envs import make_env

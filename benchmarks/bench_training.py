@@ -341,7 +341,7 @@ def attack_times(task: str, repeats: int, update_ms: float | None) -> list[dict]
     from rgcrl_trl.config import load_config
     from rgcrl_trl.envs import make_env
     from rgcrl_trl.models import make_actor_critic
-    from rgcrl_trl.pipeline import make_mixed_attack
+    from rgcrl_trl.attacks.config import make_mixed_attack
 
     torch.manual_seed(0)
     env = make_env(task, seed=0)

@@ -20,7 +20,7 @@ import torch
 from rgcrl_trl.config import load_config
 from rgcrl_trl.envs import make_env
 from rgcrl_trl.evaluate import evaluate_under_attack, load_policy
-from rgcrl_trl.pipeline import make_mixed_attack
+from rgcrl_trl.attacks.config import make_mixed_attack
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 from torchrl.objectives import DDPGLoss, SoftUpdate
 
-from rgcrl_trl.attacks import make_attack
+from rgcrl_trl.attacks.config import attack_from_config
 from rgcrl_trl.config import ConfigError, load_config, validate
 from rgcrl_trl.objectives.rddpg import AdversarialObservations
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
@@ -59,10 +59,11 @@ def main(overrides=None):
 
     # 4. adversarial training batches: the critic attack of Pattanaik et al. on the current
     #    actor and critic, the `attack` section's budget, a share adv_prob of each batch
-    attack = make_attack("critic", actor, critic=critic, seed=cfg.env.seed,
-                         delta_m=cfg.attack.delta_m, delta_a=cfg.attack.delta_a,
-                         steps=cfg.rddpg.attack_steps, eta=cfg.attack.eta,
-                         step_rule=cfg.rddpg.attack_step_rule, step_size=cfg.attack.step_size)
+    #    (its own step count and rule: rddpg.attack_steps, rddpg.attack_step_rule)
+    attack = attack_from_config("critic", actor, {**cfg.attack,
+                                                  "whitebox_steps": cfg.rddpg.attack_steps,
+                                                  "step_rule": cfg.rddpg.attack_step_rule},
+                                critic=critic, seed=cfg.env.seed)
     adversarial = AdversarialObservations(attack, cfg.rddpg.adv_prob, seed=cfg.env.seed)
 
     # 5. collector (one episode per batch), HER buffer of whole episodes

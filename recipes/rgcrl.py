@@ -17,11 +17,12 @@ from pathlib import Path
 import torch
 from torchrl.objectives import SoftUpdate
 
+from rgcrl_trl.attacks.config import make_mixed_attack
 from rgcrl_trl.config import load_config, validate_rgcrl
 from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
-                                make_mixed_attack, make_trainer, register_standard_hooks, train, cli,
-                                setup_run, trainable)
+                                make_trainer, register_standard_hooks, train, cli, setup_run,
+                                trainable)
 
 CONFIG = Path(__file__).with_name("config_rgcrl.yaml")
 

@@ -25,6 +25,8 @@ from typing import Any
 import torch
 from torchrl.trainers import Trainer, TrainerHookBase
 
+from rgcrl_trl.trainer_access import registered_modules, stop_requested
+
 CHECKPOINT_FORMAT = 1
 STATE_FILE = "state.pt"
 CHECKPOINT_FILE = "checkpoint.pt"
@@ -102,6 +104,58 @@ def load_policy_weights(path: str | Path) -> dict:
             "env_steps": int(trainer["state"]["collected_frames"])}
 
 
+def load_policy(path, env=None):
+    """Rebuild the deterministic actor of a recipe checkpoint: ``(actor, normalizer, config)``.
+
+    ``path`` is a finished run's ``checkpoint.pt`` or the ``state.pt`` of a run in progress or
+    stopped (its current networks), read with ``weights_only=True``. ``env`` (for the specs)
+    defaults to ``make_env(config["env"]["task"])``.
+    """
+    from rgcrl_trl.envs import make_env
+    from rgcrl_trl.models import make_actor_critic
+
+    ckpt = load_policy_weights(path)
+    cfg = ckpt["config"]
+    if env is None:
+        env = make_env(cfg["env"]["task"], max_episode_steps=cfg["env"]["episode_steps"])
+    actor, _, normalizer = make_actor_critic(env)
+    if "sac" in cfg:  # SAC-HER: a stochastic actor, evaluated in its deterministic mode
+        from rgcrl_trl.models import make_sac_actor
+        actor = make_sac_actor(env, normalizer)
+    actor.load_state_dict(ckpt["actor"])
+    if normalizer is not None:
+        normalizer.load_state_dict(ckpt["normalizer"])
+    return actor, normalizer, cfg
+
+
+def load_agent(path, env=None):
+    """``(actor, critic, normalizer, config)`` of a recipe checkpoint or a run's ``state.pt``
+    (``weights_only=True``): :func:`load_policy`'s actor and normaliser, and the first of the
+    loss's twin critics (DDPG's only critic), which the critic attack needs.
+    """
+    from rgcrl_trl.envs import make_env
+    from rgcrl_trl.models import make_actor_critic
+
+    weights = load_policy_weights(path)
+    if "loss" not in weights:
+        raise ValueError(f"{str(path)!r} is a released policy: it holds no critic (the "
+                         f"critic attack needs the run's checkpoint.pt or state.pt)")
+    cfg = weights["config"]
+    if env is None:
+        env = make_env(cfg["env"]["task"], max_episode_steps=cfg["env"]["episode_steps"])
+    actor, normalizer, cfg = load_policy(path, env)
+    _, critic, _ = make_actor_critic(env)
+    critic.module.__dict__["normalizer"] = normalizer  # share the loaded statistics
+    loss_state = weights["loss"]
+    prefix = "qvalue_network_params."  # TD3 / RGCAC / SAC: twin critics stacked on dim 0
+    critic_state = {k[len(prefix):]: v[0] for k, v in loss_state.items() if k.startswith(prefix)}
+    if not critic_state:  # DDPG (RDDPG-HER): one critic
+        prefix = "value_network_params."
+        critic_state = {k[len(prefix):]: v for k, v in loss_state.items() if k.startswith(prefix)}
+    critic.load_state_dict(critic_state)
+    return actor, critic, normalizer, cfg
+
+
 def _flatten(d: dict, prefix: str = "") -> dict:
     out = {}
     for k, v in d.items():
@@ -157,13 +211,6 @@ def migrate_trainer_state(saved: dict, trainer: Trainer) -> dict:
 
 #: generators saved under an older name (RunState.restore): new name -> old name
 GENERATOR_ALIASES = {"stepper.attack": "optim_batch_op0.1"}
-
-
-def registered_modules(trainer: Trainer) -> list[str]:
-    """Names of the modules registered on a torchrl Trainer (``register_module``), less its
-    fallback ``optimizer``. TorchRL has no public accessor: this reads ``trainer._modules``,
-    here only."""
-    return [k for k in trainer._modules if k != "optimizer"]
 
 
 def saved_wandb_id(run_dir: str | Path) -> str | None:
@@ -305,7 +352,7 @@ class RunState(TrainerHookBase):
 
     def on_stop(self) -> None:
         """``shutdown``: a run stopped early by a signal saves its state at that boundary."""
-        if self.trainer is not None and self.trainer._stop_training:
+        if self.trainer is not None and stop_requested(self.trainer):
             self.save()
 
     def register(self, trainer: Trainer, name: str = "run_state"):

@@ -13,14 +13,17 @@ from torchrl.collectors import Collector
 from torchrl.trainers import TargetNetUpdaterHook, Trainer
 
 from rgcrl_trl.checkpointing import (CHECKPOINT_FILE, STATE_FILE, RunState, lock_run_dir,
-                                    registered_modules, release_run_locks, saved_wandb_id)
+                                    release_run_locks, saved_wandb_id)
 from rgcrl_trl.config import ConfigError
 from rgcrl_trl.envs import goal_reward_fn, make_env
-from rgcrl_trl.evaluate import evaluate_policy
+from rgcrl_trl.attacks.config import make_mixed_attack  # noqa: F401 (recipes' import)
+from rgcrl_trl.rollouts import evaluate_policy, evaluate_under_attack
 from rgcrl_trl.her import make_her_replay_buffer
 from rgcrl_trl.training import (EpisodeReplay, EpochEvaluation, FinalArtifacts, NormalizerHook,
                                 TrainLog, cfg_to_dict, make_logger)
 from rgcrl_trl.safety import NonFiniteGuard, find_optimizers
+from rgcrl_trl.trainer_access import (optim_count, registered_modules, run_shutdown_hooks,
+                                      stop_requested)
 
 EVAL_SEED_OFFSET = 10_000
 
@@ -164,7 +167,7 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
         run_dir, cfg_to_dict(cfg), modules={"actor": actor, "normalizer": normalizer, **modules},
         evaluation=evaluation, final_eval=final_eval,
         counters=lambda: {"collected_frames": trainer.collected_frames,
-                          "optim_steps": trainer._optim_count},
+                          "optim_steps": optim_count(trainer)},
         logger=logger, total_frames=total_frames(cfg), keep_state=cfg.checkpoint.keep_state,
     )
     final.register(trainer)
@@ -197,37 +200,18 @@ def train(trainer) -> bool:
     whether the run completed."""
     try:
         if trainer.collected_frames >= trainer.total_frames:  # resumed after its last episode
-            trainer._shutdown_hook()  # final evaluation, checkpoint.pt, summary.json
+            run_shutdown_hooks(trainer)  # final evaluation, checkpoint.pt, summary.json
             return True
         with trainer.stop_on_signal():
             trainer.train()
-        return not trainer._stop_training
+        return not stop_requested(trainer)
     finally:
         release_run_locks()
-
-
-def make_mixed_attack(cfg_attack, policy, *, seed: int | None = None, out_key=None):
-    """The mixed attack of Eq. 3 from an ``attack`` config section."""
-    from rgcrl_trl.attacks import make_attack
-
-    kwargs = {} if out_key is None else {"out_keys": [out_key]}
-    return make_attack(
-        "mixed", policy, seed=seed, delta_m=cfg_attack.delta_m, delta_a=cfg_attack.delta_a,
-        omega=cfg_attack.omega,
-        whitebox={"steps": cfg_attack.whitebox_steps, "eta": cfg_attack.eta, "xi": cfg_attack.xi,
-                  "step_rule": cfg_attack.step_rule, "step_size": cfg_attack.step_size,
-                  "restarts": cfg_attack.get("whitebox_restarts", 1)},
-        blackbox={"iterations": cfg_attack.blackbox_iterations, "beta": cfg_attack.ucb_beta,
-                  # sections saved before the field existed ran with the class default, 256
-                  "n_candidates": cfg_attack.get("blackbox_candidates", 256)},
-        **kwargs)
 
 
 def attacked_eval(cfg, eval_env, attack_section, seed_offset: int = 1):
     """``{"eval_attacked": fn(policy, episodes)}``: success and robustness under the mixed
     attack (Fig. 4), on the evaluation env, with its own seeded attack."""
-    from rgcrl_trl.evaluate import evaluate_under_attack
-
     def fn(policy, episodes):
         eval_env.set_seed(eval_seed(cfg))   # the clean evaluation's episodes, attacked
         attack = make_mixed_attack(attack_section, policy, seed=cfg.env.seed + seed_offset)

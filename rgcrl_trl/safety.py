@@ -21,6 +21,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.trainers import Trainer, TrainerHookBase
 
+from rgcrl_trl.trainer_access import optim_count
+
 MODES = ("raise", "skip")
 
 
@@ -60,7 +62,7 @@ class NonFiniteGuard(TrainerHookBase):
     def _where(self) -> str:
         if self.trainer is None:
             return ""
-        return (f" at learning step {self.trainer._optim_count} "
+        return (f" at learning step {optim_count(self.trainer)} "
                 f"(env step {self.trainer.collected_frames})")
 
     def check_batch(self, batch: TensorDictBase) -> TensorDictBase:

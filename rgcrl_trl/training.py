@@ -28,12 +28,11 @@ from typing import Any, Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.trainers import (DefaultOptimizationStepper, OptimizationStepper, ReplayBufferTrainer,
-                              Trainer, TrainerHookBase)
+from torchrl.trainers import OptimizationStepper, ReplayBufferTrainer, Trainer, TrainerHookBase
 
 from rgcrl_trl.checkpointing import (CHECKPOINT_FORMAT, STATE_FILE, atomic_torch_save,  # noqa: F401
                                      atomic_write_json, load_checkpoint)
-from rgcrl_trl.evaluate import evaluate_policy
+from rgcrl_trl.rollouts import evaluate_policy
 
 
 class NormalizerHook(TrainerHookBase):
@@ -86,12 +85,12 @@ class EpisodeReplay(ReplayBufferTrainer):
     # nested dict of tensors, and loading writes them back through the storage.
     def state_dict(self) -> dict[str, Any]:
         rb = self.replay_buffer
-        n = len(rb._storage)
-        episodes = rb._storage._storage[:n].clone() if n else None  # a view would save it all
+        n = len(rb.storage)
+        episodes = rb.storage[:n].clone() if n else None  # a view would save it all
         return {"len": n, "episodes": episodes.to_dict() if n else {},
                 "batch_size": list(episodes.batch_size) if n else [],
                 "names": list(episodes.names) if n else [],
-                "writer": rb._writer.state_dict(), "sampler": rb._sampler.state_dict()}
+                "writer": rb.writer.state_dict(), "sampler": rb.sampler.state_dict()}
 
     def load_state_dict(self, state_dict) -> None:
         rb = self.replay_buffer
@@ -100,9 +99,9 @@ class EpisodeReplay(ReplayBufferTrainer):
         if n:
             episodes = TensorDict(state_dict["episodes"], batch_size=state_dict["batch_size"])
             episodes.names = state_dict["names"]
-            rb._storage.set(torch.arange(n), episodes)
-        rb._writer.load_state_dict(state_dict["writer"])
-        rb._sampler.load_state_dict(state_dict["sampler"])
+            rb.storage.set(torch.arange(n), episodes)
+        rb.writer.load_state_dict(state_dict["writer"])
+        rb.sampler.load_state_dict(state_dict["sampler"])
 
     def register(self, trainer: Trainer, name: str = "replay_buffer"):
         trainer.register_op("batch_process", self.extend)
@@ -330,6 +329,21 @@ def cfg_to_dict(cfg) -> dict:
     return OmegaConf.to_container(cfg, resolve=True)
 
 
+def clip_gradients(optimizer: torch.optim.Optimizer, clip_grad_norm: bool,
+                   clip_norm: float | None) -> float:
+    """The gradient norm of the optimiser's parameters, clipped as a torchrl Trainer's
+    ``clip_grad_norm`` / ``clip_norm`` say (by norm, or by value when ``clip_grad_norm`` is
+    false); the norm before clipping is returned."""
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    if clip_grad_norm and clip_norm is not None:
+        return float(torch.nn.utils.clip_grad_norm_(params, clip_norm))
+    grads = [p.grad.detach().pow(2).sum() for p in params if p.grad is not None]
+    norm = float(torch.stack(grads).sum().sqrt()) if grads else 0.0
+    if clip_norm is not None:
+        torch.nn.utils.clip_grad_value_(params, clip_norm)
+    return norm
+
+
 class SummedLossStepper(OptimizationStepper):
     """One optimiser step on the sum of a loss's ``loss_*`` entries, with its own optimiser.
 
@@ -350,8 +364,7 @@ class SummedLossStepper(OptimizationStepper):
     def step(self, trainer: Trainer, sub_batch: TensorDictBase) -> TensorDictBase:
         losses = trainer.compute_loss(sub_batch)
         sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
-        grad_norm = DefaultOptimizationStepper._compute_and_clip_grad_norm(
-            self.optimizer, trainer.clip_grad_norm, trainer.clip_norm)
+        grad_norm = clip_gradients(self.optimizer, trainer.clip_grad_norm, trainer.clip_norm)
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=self.zero_grad_set_to_none)
         out = {k: v.detach() for k, v in losses.items() if v.numel() == 1}  # scalars only

@@ -17,7 +17,7 @@ from rgcrl_trl.attacks import (
     ATTACKS, BlackBoxAttack, CriticAttack, MixedAttack, ObservationAttack, PerturbationSet,
     PGDAttack, PolicyDivergence, RandomAttack, WhiteBoxAttack, make_attack, project_l1_ball,
     sample_l1_ball)
-from rgcrl_trl.attacks.blackbox import _BatchGP
+from rgcrl_trl.attacks.blackbox import _BatchGP, _FittedGP, _MaternGP
 
 torch.set_num_threads(1)
 FAST = dict(steps=3)           # white-box / critic / pgd
@@ -206,6 +206,7 @@ def test_zero_budget_is_identity(name):
 
 
 # --------------------------------------------------------------------------- strength
+@pytest.mark.slow
 def test_whitebox_beats_uniform_random(reach):
     _, actor, _, _, states = reach
     wb = WhiteBoxAttack(actor, 0.05, 0.01, seed=0)
@@ -263,20 +264,70 @@ def test_blackbox_beats_random_search_at_equal_queries(reach):
 
 
 def test_gp_posterior_matches_gpytorch():
+    """The fitted surrogate's marginal posterior is gpytorch's own q=1 posterior."""
     torch.manual_seed(0)
     n, i, c, d = 3, 5, 7, 4
     x, y, xc = torch.rand(n, i, d), torch.randn(n, i), torch.rand(n, c, d)
-    lik = gpytorch.likelihoods.GaussianLikelihood(batch_shape=torch.Size([n]))
-    model = _BatchGP(x, y, lik, torch.Size([n]))
-    model.covar_module.base_kernel.lengthscale = 0.7
-    lik.noise = 1e-3
-    model.eval()
-    lik.eval()
+    gp = _FittedGP(n, 0.7, 1e-3, steps=0)
+    gp.condition([x[..., :1], x[..., 1:]], y)          # blocks are concatenated
     with torch.no_grad():
-        ref = model(xc.transpose(0, 1).unsqueeze(-2))  # q=1 posterior per candidate
-        mean, var = BlackBoxAttack._posterior(model, lik, x, y, xc)
+        ref = gp.model(xc.transpose(0, 1).unsqueeze(-2))  # q=1 posterior per candidate
+        mean, var = gp.posterior([xc[..., :1], xc[..., 1:]])
     torch.testing.assert_close(mean, ref.mean.squeeze(-1).T, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(var, ref.variance.squeeze(-1).T, atol=1e-4, rtol=1e-4)
+
+
+def test_blackbox_default_picks_are_pinned():
+    """Seed 7 picks the vertices recorded before Algorithm 1 was merged into one loop
+    (2026-12-16): a refactor of the default path must not change what it finds. Code per
+    state and ball: +-(coordinate + 1), the sign of the vertex."""
+    actor, _ = small_policy(6, 3, 2, hidden=16)
+    bb = BlackBoxAttack(actor, 0.2, 0.1, seed=7)
+    with torch.no_grad():
+        bb.perturb(batch_td((8,), 6, 3, seed=5))
+    d = bb.last_delta.unflatten(-1, (2, 6))
+    assert ((d != 0).sum(-1) == 1).all()                    # a vertex of each ball
+    i = d.abs().argmax(-1)
+    code = (i + 1) * d.gather(-1, i.unsqueeze(-1)).squeeze(-1).sign().long()
+    assert code.tolist() == [[-4, 6], [-6, 6], [-5, -5], [-2, 3], [-5, 1], [4, -1],
+                             [-1, -4], [-2, 4]]
+    assert bb.last_history.argmax(-1).tolist() == [9, 3, 1, 9, 4, 4, 9, 3]
+
+
+def test_blackbox_surrogates_share_one_loop():
+    """The loop reads only a surrogate's posterior: the gpytorch surrogate without fitting
+    (the same hyper-parameters) makes the same picks as the closed-form default, and with
+    fitting it moves its hyper-parameters and still returns its best feasible probe."""
+    actor, _ = small_policy(6, 3, 2, hidden=16)
+    td = batch_td((16,), 6, 3, seed=2)
+    made = []
+
+    class Unfitted(BlackBoxAttack):
+        def make_surrogate(self, n, lengthscale, device):
+            made.append(_FittedGP(n, lengthscale, self.noise, 0, device))
+            return made[-1]
+
+    class Fitted(BlackBoxAttack):
+        def make_surrogate(self, n, lengthscale, device):
+            made.append(super().make_surrogate(n, lengthscale, device))
+            return made[-1]
+
+    kw = dict(seed=3, iterations=6, vertex_frac=0.5, local_frac=0.25)
+    ref = BlackBoxAttack(actor, 0.2, 0.1, **kw)
+    assert isinstance(ref.make_surrogate(4, 1.0, None), _MaternGP)
+    alt = Unfitted(actor, 0.2, 0.1, **kw)
+    with torch.no_grad():
+        ref.perturb(td)
+        alt.perturb(td)
+    assert torch.equal(ref.last_delta, alt.last_delta)
+    fit = Fitted(actor, 0.2, 0.1, fit_steps=5, **kw)
+    with torch.no_grad():
+        f = fit.divergence(td)
+    start, fitted = (gp.model.covar_module.base_kernel.lengthscale for gp in made)
+    assert isinstance(made[-1], _FittedGP)
+    assert start.shape == fitted.shape == (16, 1, 1) and not torch.allclose(start, fitted)
+    assert fit.perturbation.is_feasible(fit.last_delta, (6,)).all()
+    torch.testing.assert_close(fit.last_f, f)
 
 
 def test_blockwise_matern_posterior_matches_gpytorch():
@@ -527,7 +578,8 @@ def test_projection_holds_the_radius_for_far_away_inputs(d, n, seed, scale, r):
 @pytest.mark.parametrize("name,kwargs", [
     ("whitebox", {}), ("whitebox", dict(step_rule="normalized", steps=3)),
     ("whitebox", dict(step_rule="paper", eta=10.0, steps=3)),   # the issue's overshooting case
-    ("blackbox", FAST_BB), ("random", dict(n_samples=3)), ("gaussian", {}), ("vertex", {}),
+    ("blackbox", FAST_BB), ("blackbox", dict(fit_steps=2, **FAST_BB)),
+    ("random", dict(n_samples=3)), ("gaussian", {}), ("vertex", {}),
     ("critic", dict(steps=3, step_rule="paper", eta=10.0)),
     ("mixed", dict(whitebox=dict(steps=2), blackbox=FAST_BB, omega=0.5, draw="sample"))])
 @pytest.mark.parametrize("obs_scale", [1.0, 1e3])

@@ -35,6 +35,7 @@ def reacher(gain=0.6):
                             out_keys=["action"])
 
 
+@pytest.mark.slow
 def test_scale_zero_replays_the_clean_episodes():
     """Same env seed, zero budget: the attacked path sees s~ = s, so f = 0 at every step and
     every episode ends as it did clean (the policy succeeds on some, fails on others)."""
@@ -50,6 +51,7 @@ def test_scale_zero_replays_the_clean_episodes():
     assert zero["success_rate"] == pytest.approx(clean["success_rate"])
 
 
+@pytest.mark.slow
 def test_robustness_grows_with_the_budget():
     """The white-box attack's f (Eq. 4) rises with the budget multiple (same episodes)."""
     policy = reacher()
@@ -120,6 +122,7 @@ def checkpoint(tmp_path):
     return make
 
 
+@pytest.mark.slow
 def test_cli_writes_clean_and_per_scale_results(checkpoint, tmp_path, capsys):
     out = tmp_path / "eval.json"
     main([str(checkpoint()), "--attack", "mixed", "--budget-scales", "0,1,2", "--episodes",
@@ -159,6 +162,7 @@ def test_cli_rejects_bad_arguments(checkpoint, args, msg, capsys):
     assert re.search(msg, err), err
 
 
+@pytest.mark.slow
 def test_cli_missing_or_old_checkpoint_is_a_clear_error(checkpoint, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([str(tmp_path / "missing.pt"), "--attack", "mixed"])
@@ -173,6 +177,7 @@ def test_cli_missing_or_old_checkpoint_is_a_clear_error(checkpoint, tmp_path, ca
     assert result["attack_source"].endswith("config_td3_her.yaml")
 
 
+@pytest.mark.slow
 def test_a_runs_state_pt_is_evaluated_like_its_checkpoint(tmp_path):
     """A run in progress has only state.pt: load_policy rebuilds the same actor and normaliser
     from it as from the checkpoint.pt the same run writes at its end."""
@@ -203,6 +208,7 @@ def test_a_runs_state_pt_is_evaluated_like_its_checkpoint(tmp_path):
         load_policy(tmp_path / "x.pt")
 
 
+@pytest.mark.slow
 def test_recipe_evaluation_depends_on_the_weights_and_test_seed_only():
     """The recipes' per-epoch (and final) evaluations re-seed the evaluation env: the same
     policy gets the same clean and attacked figures whatever ran on that env before (an
@@ -246,12 +252,13 @@ def _tiny_checkpoint(tmp_path, method: str):
     return tmp_path / method / "checkpoint.pt"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["td3_her", "sac_her", "rddpg_her", "rgcrl"])
 def test_released_policy_loads_and_acts_like_its_checkpoint(tmp_path, method):
     """models/<task>/<method>_s<seed>.pt: actor + normaliser + config + commit, small, loaded by
     load_policy (weights_only) to the same actions as the checkpoint it came from."""
     from rgcrl_trl.export import export_policy
-    from rgcrl_trl.attacks.measure import load_policy as load_with_critic
+    from rgcrl_trl.checkpointing import load_agent as load_with_critic
 
     ckpt = _tiny_checkpoint(tmp_path, method)
     recorded = torch.load(ckpt, weights_only=True)["commit"]  # recipes record their code

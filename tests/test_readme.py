@@ -1,4 +1,5 @@
 """The README's "Using the pieces in your own TorchRL pipeline" snippets run as written."""
+import pytest
 import re
 from pathlib import Path
 
@@ -14,6 +15,7 @@ def _snippets() -> list[str]:
     return re.findall(r"```python\n(.*?)```", section, flags=re.S)
 
 
+@pytest.mark.slow
 def test_readme_pipeline_snippets_run():
     from rgcrl_trl.envs import goal_reward_fn, make_env
 

@@ -23,6 +23,7 @@ def load_recipe(name):
     return module
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("recipe", ["td3_her", "rgcrl", "rddpg_her"])
 def test_recipe_runs_and_writes_artifacts(recipe, tmp_path):
     load_recipe(recipe).main([*TINY, f"logger.out_dir={tmp_path}", "logger.backend=wandb",
@@ -40,13 +41,14 @@ def test_recipe_runs_and_writes_artifacts(recipe, tmp_path):
     assert cfg["env"]["task"] == "Reach"
     assert torch.equal(actor.state_dict()["module.mlp.0.weight"],
                        ckpt["loss"]["actor_network_params.module.mlp.0.weight"])
-    from rgcrl_trl.attacks.measure import load_policy as load_with_critic
-    _, critic, _ = load_with_critic(run / "checkpoint.pt")  # the critic attack's critic
+    from rgcrl_trl.checkpointing import load_agent
+    _, critic, _, _ = load_agent(run / "checkpoint.pt")  # the critic attack's critic
     key = "value_network_params" if recipe == "rddpg_her" else "qvalue_network_params"
     w = ckpt["loss"][f"{key}.module.mlp.0.weight"]
     assert torch.equal(critic.state_dict()["module.mlp.0.weight"], w if w.ndim == 2 else w[0])
 
 
+@pytest.mark.slow
 def test_sac_recipe_runs_and_its_stochastic_actor_reloads(tmp_path):
     """sac_her's actor is a ProbabilisticActor: load_policy (deterministic actor) does not
     apply; the checkpoint rebuilds it with make_sac_actor."""
@@ -76,6 +78,7 @@ def test_sac_recipe_runs_and_its_stochastic_actor_reloads(tmp_path):
                                    evaluation.policy(td.clone())["action"])
 
 
+@pytest.mark.slow
 def test_same_seed_same_training(tmp_path):
     recipe = load_recipe("td3_her")
     weights = []

@@ -42,6 +42,7 @@ def _wait_for_new_state(path, after=0.0, proc=None, timeout=120.0):
     return path.stat().st_mtime_ns
 
 
+@pytest.mark.slow
 def test_stop_kill_resume_repeats_the_uninterrupted_run(tmp_path):
     """SIGTERM -> clean stop with state.pt (exit 3); resume; SIGKILL after the next periodic
     state.pt; resume again: the run completes its 300 env steps with the same weights, counters
@@ -83,6 +84,7 @@ def test_stop_kill_resume_repeats_the_uninterrupted_run(tmp_path):
     assert len(runs) == 1, runs  # three processes, one wandb run id
 
 
+@pytest.mark.slow
 def test_resume_refuses_bad_requests(tmp_path):
     recipe = load_recipe("td3_her")
     base = [*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}", "logger.exp_name=run"]
@@ -205,6 +207,7 @@ def test_bad_rgcrl_input_fails_before_work(override, field):
         validate_rgcrl(load_config(RGCRL_CFG, override))
 
 
+@pytest.mark.slow
 def test_same_seed_same_first_losses(tmp_path):
     """Determinism on CPU: two runs with one seed log identical losses at every epoch."""
     recipe = load_recipe("rgcrl")
@@ -217,6 +220,7 @@ def test_same_seed_same_first_losses(tmp_path):
     assert curves[0] == curves[1] and "train/loss_lambda" in curves[0][0]
 
 
+@pytest.mark.slow
 def test_resume_after_a_kill_during_the_final_evaluation(tmp_path):
     """state.pt says every step is done but checkpoint.pt was never written: resuming writes
     the final artifacts without training one more episode."""
@@ -235,6 +239,7 @@ def test_resume_after_a_kill_during_the_final_evaluation(tmp_path):
         assert torch.equal(got["loss"][key], expected["loss"][key]), key
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("recipe", ["rgcrl", "sac_her", "rddpg_her"])
 def test_every_recipe_resumes_exactly(recipe, tmp_path):
     """SIGTERM after the first state.pt, resume: same weights as the uninterrupted run (the
@@ -277,6 +282,7 @@ def test_recipe_stops_on_a_nan_reward_before_any_parameter_moves(recipe, tmp_pat
     assert not (tmp_path / "run" / "summary.json").exists()
 
 
+@pytest.mark.slow
 def test_state_holds_only_the_filled_episodes(tmp_path):
     """state.pt stores the 4 collected episodes, not the 20000 preallocated (a saved view would
     write the whole storage: 130 MB on Reach)."""
@@ -315,6 +321,7 @@ def test_out_dir_given_relative_or_absolute_is_the_same_run(tmp_path, monkeypatc
     assert config_differences(saved, {"logger": {"out_dir": "other"}, "optim": {"lr_actor": 1e-3}})
 
 
+@pytest.mark.slow
 def test_a_run_trained_by_another_process_is_refused_until_it_dies(tmp_path):
     from rgcrl_trl.checkpointing import lock_run_dir, release_run_locks
 

@@ -68,6 +68,7 @@ def test_lambda_rises_when_f_exceeds_beta(env):
     assert f > 0.1 and end > start
 
 
+@pytest.mark.slow
 def test_lambda_falls_when_f_below_beta_and_stays_positive(env):
     start, end, f = _lambda_after_steps(env, perturb=1e-4)
     assert f < 0.1 and end < start

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from rgcrl_trl import sweep
-from rgcrl_trl.sweep import EvalSettings, Run
+from rgcrl_trl.sweep import EvalSettings, Run, execute, planning
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["collector.epochs=2", "collector.episodes_per_epoch=2", "collector.learning_steps=3",
@@ -61,20 +61,20 @@ class FakeRunner:
 
 
 def test_train_command_is_the_recipe_with_the_runs_keys():
-    cmd = sweep._train_command("td3_her", "Push", 3, Path("out"), ["collector.epochs=5"])
+    cmd = planning._train_command("td3_her", "Push", 3, Path("out"), ["collector.epochs=5"])
     assert cmd[0] == sys.executable and cmd[1] == str(ROOT / "recipes" / "td3_her.py")
     assert {"env.task=Push", "env.seed=3", "logger.exp_name=td3_her_Push_s3", "threads=1",
             f"logger.out_dir={Path('out').resolve()}", "logger.progress_bar=false"} <= set(cmd)
     assert cmd[-1] == "collector.epochs=5"  # overrides come last
     with pytest.raises(ValueError, match="unknown method 'ppo'; valid methods are .*'rgcrl'"):
-        sweep._train_command("ppo", "Reach", 0, "out")
+        planning._train_command("ppo", "Reach", 0, "out")
 
 
 def test_a_stopped_run_is_resumed_not_retrained(tmp_path):
-    assert "resume=true" not in sweep._train_command("rgcrl", "Push", 0, tmp_path)
+    assert "resume=true" not in planning._train_command("rgcrl", "Push", 0, tmp_path)
     (tmp_path / "rgcrl_Push_s0").mkdir()
     (tmp_path / "rgcrl_Push_s0" / "state.pt").write_bytes(b"")
-    assert "resume=true" in sweep._train_command("rgcrl", "Push", 0, tmp_path)
+    assert "resume=true" in planning._train_command("rgcrl", "Push", 0, tmp_path)
 
 
 def test_overrides_are_checked():
@@ -145,7 +145,7 @@ def test_eval_uses_the_recipes_current_attack_and_redoes_a_stale_one(tmp_path):
     settings = EvalSettings(episodes=5, budget_scales=(0.0, 1.0), budget_episodes=2)
     run = Run("td3_her", "Reach", 0, tmp_path)
     fake_training(run)
-    cmd = sweep._eval_command(run, settings)
+    cmd = planning._eval_command(run, settings)
     assert cmd[cmd.index("--attack-config") + 1].endswith("recipes/config_td3_her.yaml")
     fake_eval(run, settings, [1.0], [0.1])
     assert sweep.is_evaluated(run, settings)
@@ -162,16 +162,17 @@ def test_eval_command_falls_back_to_the_recipe_budget_for_old_checkpoints(tmp_pa
                             attack_from="checkpoint")
     run = Run("sac_her", "Reach", 2, tmp_path)
     fake_training(run)
-    cmd = sweep._eval_command(run, settings)
+    cmd = planning._eval_command(run, settings)
     assert cmd[1:3] == ["-m", "rgcrl_trl.evaluate"]
     assert cmd[cmd.index("--seed") + 1] == str(sweep.DEFAULT_EVAL_SEED + 2)
     assert cmd[cmd.index("--budget-scales") + 1] == "0,1,2"
     assert "--attack-config" not in cmd
     run.summary.write_text(json.dumps({"config": {"env": {}}}))  # saved before `attack`
-    cmd = sweep._eval_command(run, settings)
+    cmd = planning._eval_command(run, settings)
     assert cmd[cmd.index("--attack-config") + 1].endswith("recipes/config_sac_her.yaml")
 
 
+@pytest.mark.slow
 def test_report_markdown_csv_and_figures(tmp_path):
     settings = EvalSettings(budget_scales=(0.0, 1.0, 2.0))
     runs = []
@@ -236,7 +237,7 @@ def test_ray_path_submits_every_step_as_a_one_cpu_task(tmp_path, monkeypatch):
     fake_training(runs[1])
     runner = FakeRunner(settings)
     runner.runs = runs
-    monkeypatch.setattr(sweep, "run_command", runner)
+    monkeypatch.setattr(execute, "run_command", runner)
     jobs, _ = sweep.plan(runs, settings)
     status = sweep.execute_ray(jobs, settings, "ray://head:10001")
     assert log[0] == ("init", {"address": "ray://head:10001"})
@@ -281,6 +282,7 @@ def test_run_command_logs_and_stops_after_a_failed_step(tmp_path):
     assert "never" not in log.read_text()
 
 
+@pytest.mark.slow
 def test_tiny_real_sweep_trains_evaluates_reports_and_skips_on_rerun(tmp_path, monkeypatch):
     """One real tiny recipe run and its real evaluation, through the CLI and the commands the
     sweep builds (run in this process); the rerun runs no command at all."""
@@ -298,7 +300,7 @@ def test_tiny_real_sweep_trains_evaluates_reports_and_skips_on_rerun(tmp_path, m
             recipe.main(cmd[2:])
         return 0
 
-    monkeypatch.setattr(sweep, "run_command", run_in_process)
+    monkeypatch.setattr(execute, "run_command", run_in_process)
     args = ["--methods", "td3_her", "--tasks", "Reach", "--seeds", "0", "--out",
             str(tmp_path / "runs"), "--episodes", "2", "--budget-scales", "0,1",
             "--budget-episodes", "1", "--report-dir", str(tmp_path / "report"), *TINY]
@@ -317,6 +319,6 @@ def test_tiny_real_sweep_trains_evaluates_reports_and_skips_on_rerun(tmp_path, m
     assert (tmp_path / "report" / "fig3_training_curves.png").is_file()
 
     calls = []
-    monkeypatch.setattr(sweep, "run_command", lambda *a: calls.append(a) or 0)
+    monkeypatch.setattr(execute, "run_command", lambda *a: calls.append(a) or 0)
     assert sweep.main(args) == 0
     assert calls == []

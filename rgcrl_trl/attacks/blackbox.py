@@ -1,19 +1,27 @@
 """Black-box attack with Bayesian optimisation (paper, Sec. III-A-1, Algorithm 1).
 
 For every state of a batch, maximise ``f(Delta, s, g, pi)`` (Eq. 4) over the budget of Eq. 5 by
-querying the policy only (never its gradients): a Gaussian-process surrogate of ``f`` is fitted
-to the memory ``M = {(Delta_i, f_i)}``, the next probe maximises the UCB acquisition, it is
-evaluated, added to ``M``, and the GP is updated (Alg. 1, lines 1-6). The attack returns the
-best probe in ``M``, which is feasible because every probe is drawn inside the budget.
+querying the policy only (never its gradients). :meth:`BlackBoxAttack._search` is Algorithm 1,
+once, for every surrogate::
+
+    for i = 1..I:
+        Delta_i = argmax_Delta UCB(Delta | M_{1:i-1}),  UCB = mu + sqrt(beta) sigma   (line 2)
+        f_i = f(Delta_i, s, g, pi)                                                   (line 3)
+        M_{1:i} = M_{1:i-1} + (Delta_i, f_i)                                          (line 4)
+        condition the GP on M_{1:i}                                                   (line 5)
+
+where ``mu`` and ``sigma^2`` are the exact GP posterior mean and marginal variance
+(:class:`_ExactGP`: ``K = k(X, X) + noise I``, ``mu(c) = k(c, X) K^-1 y``,
+``sigma^2(c) = k(c, c) - k(c, X) K^-1 k(X, c)``). The attack returns the best probe in ``M``,
+which is feasible because every probe is drawn inside the budget.
 
 Choices (the paper gives none of them; defaults in brackets):
 
-* Batching: one independent GP per state, all batched over ``N`` (a batch-mode gpytorch
-  ``ExactGP`` when hyper-parameters are fitted, else :func:`_matern52_posterior`, the same
-  exact posterior in closed form); each iteration probes one new ``Delta`` per state, so one
-  iteration costs one batched policy call for the whole batch. Chosen over a single GP on
-  ``(s, Delta)`` because ``f`` of different states are different functions and the
-  per-state GPs are exact, small (``<= I`` points) and embarrassingly parallel.
+* Batching: one independent GP per state, all batched over ``N``; each iteration probes one
+  new ``Delta`` per state, so one iteration costs one batched policy call for the whole
+  batch. Chosen over a single GP on ``(s, Delta)`` because ``f`` of different states are
+  different functions and the per-state GPs are exact, small (``<= I`` points) and
+  embarrassingly parallel.
 * Budget of queries [``iterations=10``]: ``I`` policy queries per state in total, of which
   the first ``n_init`` [2] are drawn from the candidates' distribution (with an empty memory
   the UCB of the prior is constant, so its argmax is arbitrary). ``1`` more batched call
@@ -22,11 +30,16 @@ Choices (the paper gives none of them; defaults in brackets):
   ``Delta_bar`` divided by the budget of its block (each ball becomes the unit L1 ball),
   outputs are standardised per state; lengthscale = ``lengthscale`` [1.0] x the median
   pairwise distance of draws from the candidate distribution, outputscale 1, noise variance
-  1e-3. Marginal-likelihood fitting (``fit_steps`` Adam steps on the summed batch MLL) is
-  off by default [0]: with ``<= I`` points per GP it is poorly determined and it dominates
-  the cost. The UCB is evaluated from the exact posterior mean and *marginal* variance
+  1e-3. Two surrogates plug into the same loop (:meth:`BlackBoxAttack.make_surrogate`):
+  :class:`_MaternGP` (default), the kernel in closed form, and :class:`_FittedGP`
+  (``fit_steps > 0``), a batch-mode gpytorch ``ExactGP`` whose hyper-parameters start at
+  the fixed ones and take ``fit_steps`` Adam steps on the summed marginal likelihood at
+  every update. Fitting is off by default [0]: with ``<= I`` points per GP it is poorly
+  determined and it dominates the cost. Both evaluate the UCB from the marginal variance
   (tested equal to gpytorch's own q=1 posterior); gpytorch's ``model(x)`` builds the joint
-  ``C x C`` test covariance.
+  ``C x C`` test covariance. botorch's ``SingleTaskGP`` + ``UpperConfidenceBound`` plugged
+  into the same loop make the same picks but make the attack 3.5-5x slower
+  (``benchmarks/bench_blackbox_botorch.py``, ``docs/attacks.md``), so botorch is not used.
 * Acquisition [``beta=2.0``]: ``UCB(Delta) = mu(Delta) + sqrt(beta) sigma(Delta)`` (botorch's
   ``UpperConfidenceBound`` definition), maximised over a fresh candidate set per iteration
   [``n_candidates=16``]. By default every candidate is a random **vertex** of the budget
@@ -35,8 +48,8 @@ Choices (the paper gives none of them; defaults in brackets):
   high-dimensional L1 ball are far from all of them. ``vertex_frac < 1`` adds uniform draws
   inside the budget (shared), ``local_frac`` [0.0] per-state draws around the incumbent
   (uniform in an L1 ball of ``local_radius`` [0.25] of the budget, projected back).
-  Candidates already probed are skipped. Strength and cost of these choices:
-  ``docs/attacks.md`` (frontier).
+  Candidates already probed (posterior variance below twice the noise) are skipped. Strength
+  and cost of these choices: ``docs/attacks.md`` (frontier).
 * Search space: everything is drawn in the unit-ball coordinates the GP reads, so
   candidates are never rescaled; only the probe sent to the policy is mapped to the budget.
 
@@ -48,50 +61,28 @@ from __future__ import annotations
 
 import math
 
-import gpytorch
 import torch
 
 from .base import DeltaAttack
-from .perturbation import sample_l1_vertices
+from .surrogate import (_BatchGP, _ExactGP, _FittedGP, _MaternGP,  # noqa: F401
+                        _matern52_posterior, _standardise)
+from .perturbation import sample_l1_ball, sample_l1_vertices
 
 __all__ = ["BlackBoxAttack"]
 
 
-class _BatchGP(gpytorch.models.ExactGP):
-    """``batch_shape`` independent exact GPs (zero mean, scaled Matern kernel)."""
-
-    def __init__(self, train_x, train_y, likelihood, batch_shape, nu=2.5):
-        super().__init__(train_x, train_y, likelihood)
-        self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch_shape)
-        self.covar_module = gpytorch.kernels.ScaleKernel(
-            gpytorch.kernels.MaternKernel(nu=nu, batch_shape=batch_shape),
-            batch_shape=batch_shape)
-
-    def forward(self, x):
-        return gpytorch.distributions.MultivariateNormal(self.mean_module(x),
-                                                         self.covar_module(x))
-
-
-def _median_distance(d: int, generator: torch.Generator, n: int = 128,
-                     ball_dims: tuple[int, ...] | None = None, vertex_frac: float = 0.0
-                     ) -> float:
-    """Median pairwise L2 distance of draws from the candidate distribution.
-
-    ``ball_dims=None``: uniform draws in one unit L1 ball of dimension ``d`` (the domain of
-    the gpytorch path). Otherwise the product of unit balls of sizes ``ball_dims``, a share
-    ``vertex_frac`` of the draws at random vertices and the rest uniform inside (the
-    candidates of :meth:`BlackBoxAttack._search`).
+def _median_distance(ball_dims: tuple[int, ...], vertex_frac: float,
+                     generator: torch.Generator, n: int = 128) -> float:
+    """Median pairwise L2 distance of draws from the candidate distribution: the product of
+    unit balls of sizes ``ball_dims``, a share ``vertex_frac`` of the draws at random
+    vertices and the rest uniform inside (the candidates of :meth:`BlackBoxAttack._propose`).
     """
-    from .perturbation import sample_l1_ball
-    if ball_dims is None:
-        x = sample_l1_ball((n,), d, 1.0, generator=generator, dtype=torch.float64)
-    else:
-        n_v = int(round(vertex_frac * n))
-        x = torch.cat([torch.cat([sample_l1_vertices((n_v,), k, 1.0, generator=generator,
-                                                     dtype=torch.float64),
-                                  sample_l1_ball((n - n_v,), k, 1.0, generator=generator,
-                                                 dtype=torch.float64)], 0)
-                       for k in ball_dims], -1)
+    n_v = int(round(vertex_frac * n))
+    x = torch.cat([torch.cat([sample_l1_vertices((n_v,), k, 1.0, generator=generator,
+                                                 dtype=torch.float64),
+                              sample_l1_ball((n - n_v,), k, 1.0, generator=generator,
+                                             dtype=torch.float64)], 0)
+                   for k in ball_dims], -1)
     dist = torch.cdist(x, x)
     pairs = dist[torch.triu_indices(n, n, 1).unbind()]
     pairs = pairs[pairs > 0]          # repeated vertices (tiny balls) are not a scale
@@ -159,55 +150,14 @@ def _pick(parts: list[list[torch.Tensor]], k: int, pick: torch.Tensor, rows: tor
     return out
 
 
-def _matern52_posterior(x: list[torch.Tensor], y: torch.Tensor, xc: list[torch.Tensor],
-                        lengthscale: float, outputscale: float, noise: float):
-    """GP posterior mean and marginal variance at candidates, batch ``(N,)``, Matern-5/2.
-
-    ``x`` (probes, ``(N, n, d_k)``) and ``xc`` (candidates, ``(N, C, d_k)``, ``(C, d_k)``
-    when every state shares them, or a pair ``(e, s)`` with ``s`` of shape ``(N, C, 1)`` for
-    the candidates ``e * s``) come as blocks
-    of coordinates ``k`` whose concatenation is the GP input; ``y`` is ``(N, n)``. Squared
-    distances are summed block by block from ``|c|^2 + |x|^2 - 2 c.x`` (one batched product
-    per block), so the ``(N, C, D)`` candidate tensor is never concatenated nor rescaled.
-    Same numbers as gpytorch's exact posterior with a ``ScaleKernel(MaternKernel(nu=2.5))``
-    of fixed hyper-parameters (``tests/test_attacks.py``).
-    """
-    inv_l2 = 1.0 / lengthscale ** 2
-    xx = sum(torch.cdist(b, b).pow(2) for b in x) * inv_l2                     # (N, n, n)
-    cx = 0
-    for b, bc in zip(x, xc):       # a block is a tensor c, or (e, s) standing for c = e * s
-        e, s = bc if isinstance(bc, tuple) else (bc, None)
-        if e.dim() == 2:           # (C, d_k): one candidate set shared by every state
-            ex = (b @ e.T).transpose(-1, -2)                                  # (N, C, n)
-        else:
-            ex = e @ b.transpose(-1, -2)                                      # (N, C, n)
-        e2 = torch.linalg.vector_norm(e, dim=-1, keepdim=True).square_()      # ([N,] C, 1)
-        if s is not None:
-            ex, e2 = ex * s, e2 * s.square()
-        cx = cx + (e2 + b.square().sum(-1).unsqueeze(-2)).sub_(ex, alpha=2.0)
-    cx = (cx * inv_l2).clamp_min_(0)                                          # (N, C, n)
-
-    def matern(d2):
-        r = d2.sqrt().mul_(math.sqrt(5.0))
-        return (1.0 + r + r * r / 3.0) * torch.exp(-r) * outputscale
-
-    k_xx = matern(xx) + noise * torch.eye(xx.shape[-1], dtype=xx.dtype, device=xx.device)
-    chol = torch.linalg.cholesky(k_xx)                                        # (N, n, n)
-    k_cx = matern(cx)                                                         # (N, C, n)
-    w = torch.cholesky_solve(y.unsqueeze(-1), chol)                           # (N, n, 1)
-    mean = (k_cx @ w).squeeze(-1)
-    v = torch.linalg.solve_triangular(chol, k_cx.transpose(-1, -2), upper=False)  # (N, n, C)
-    var = outputscale - (v * v).sum(-2)
-    return mean, var
-
-
+# ---------------------------------------------------------------------- the attack
 class BlackBoxAttack(DeltaAttack):
     """Algorithm 1, batched over states (see the module docstring for every choice).
 
     Args:
         policy, delta_m, delta_a: see :class:`~rgcrl_trl.attacks.base.DeltaAttack`.
         iterations: ``I``, policy queries per state (default 10), ``>= n_init``.
-        n_init: initial uniform probes (default 2).
+        n_init: initial probes drawn from the candidates' distribution (default 2).
         beta: UCB weight (default 2.0).
         n_candidates: candidates per state and iteration (default 16).
         vertex_frac: share of the candidates that are random vertices of the set, shared
@@ -217,7 +167,8 @@ class BlackBoxAttack(DeltaAttack):
             are uniform in the budget, shared by every state.
         lengthscale: kernel lengthscale in units of the median pairwise distance (1.0).
         noise: GP noise variance on the standardised outputs (1e-3).
-        fit_steps: Adam steps of marginal-likelihood fitting per iteration (0: none).
+        fit_steps: Adam steps of marginal-likelihood fitting per update (0: none, the
+            closed-form surrogate; see :meth:`make_surrogate`).
 
     After a call ``last_f`` holds the best ``f`` found per state, and ``last_history`` the
     ``(N, I)`` matrix of all probed values.
@@ -257,184 +208,108 @@ class BlackBoxAttack(DeltaAttack):
         self.last_f: torch.Tensor | None = None
         self.last_history: torch.Tensor | None = None
 
-    # ------------------------------------------------------------------ helpers
-    def _candidates(self, best, n, dims, dev):
-        """(N, C, size) candidates inside the budget: around ``best`` and uniform."""
-        P, C = self.perturbation, self.n_candidates
-        n_local = int(round(self.local_frac * C))
-        parts = []
-        if C - n_local:
-            parts.append(P.sample((C - n_local, n), dims, generator=self.generator, device=dev))
-        if n_local:
-            step = P.sample((n_local, n), dims, generator=self.generator, device=dev)
-            parts.append(P.project(best.unsqueeze(0) + self.local_radius * step, dims))
-        return torch.cat(parts, 0).transpose(0, 1)
-
-    def _gp(self, n, dim, dev):
-        batch = torch.Size([n])
-        likelihood = gpytorch.likelihoods.GaussianLikelihood(batch_shape=batch).to(dev)
-        model = _BatchGP(None, None, likelihood, batch).to(dev)
-        model.covar_module.base_kernel.lengthscale = self.lengthscale * self._median(dim)
-        model.covar_module.outputscale = 1.0
-        likelihood.noise = self.noise
-        return model, likelihood
-
-    @staticmethod
-    def _posterior(model, likelihood, x, y, xc):
-        """Exact GP posterior mean and marginal variance at ``xc`` (N, C, D), batch (N,).
-
-        The same numbers as ``model.eval(); model(xc[..., None, :])`` (a q=1 posterior per
-        candidate, as botorch evaluates UCB), computed with the model's own kernel but without
-        the joint test covariance gpytorch would build (~10x faster at N=C=256).
-        """
-        kern = model.covar_module
-        k_xx = kern(x).to_dense()
-        k_xx = k_xx + likelihood.noise.unsqueeze(-1) * torch.eye(x.shape[-2], dtype=x.dtype,
-                                                                 device=x.device)
-        chol = torch.linalg.cholesky(k_xx)                          # (N, n, n)
-        k_cx = kern(xc, x).to_dense()                               # (N, C, n)
-        v = torch.linalg.solve_triangular(chol, k_cx.transpose(-1, -2), upper=False)  # (N,n,C)
-        w = torch.cholesky_solve(y.unsqueeze(-1), chol)             # (N, n, 1)
-        mean = (k_cx @ w).squeeze(-1)
-        var = kern(xc, diag=True) - (v * v).sum(-2)
-        return mean, var
-
-    def _fit(self, model, likelihood, x, y):
-        model.train()
-        likelihood.train()
-        mll = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, model)
-        opt = torch.optim.Adam(model.parameters(), lr=0.1)
-        for _ in range(self.fit_steps):
-            opt.zero_grad()
-            loss = -mll(model(x), y).sum()
-            loss.backward()
-            opt.step()
-
     # ------------------------------------------------------------------ Algorithm 1
     def _search(self, flat, obs, clean_action, dims):
-        if self.fit_steps:
-            return self._search_gpytorch(flat, obs, clean_action, dims)
-        P, n, dev, g = self.perturbation, flat.shape[0], flat.device, self.generator
+        P, n, dev = self.perturbation, flat.shape[0], flat.device
         balls = [b for b in P.blocks(dims) if b.radius > 0]   # inactive blocks stay at 0
-        dim = sum(b.stop - b.start for b in balls)
+        ball_dims = tuple(b.stop - b.start for b in balls)
         rows = torch.arange(n, device=dev)
+        n_vertex, n_uniform, _ = self._counts()
+        share = n_vertex / max(n_vertex + n_uniform, 1)
+        gp = self.make_surrogate(n, self.lengthscale * self._median(ball_dims, share), dev)
 
-        def query(z):  # z: per active ball, (N, d_b) in the unit ball
+        def f_of(z):  # z: per active ball, (N, d_b) in the unit ball
             delta = P.zeros(n, dims, device=dev)
             for b, zb in zip(balls, z):
                 delta[:, b.start:b.stop] = zb * b.radius
-            with torch.no_grad():
-                return self._f(flat, obs, delta, dims, clean_action), delta
+            return self._f(flat, obs, delta, dims, clean_action), delta
 
-        C = self.n_candidates
-        n_local = int(round(self.local_frac * C))
-        n_vertex = min(int(round(self.vertex_frac * C)), C - n_local)
-        n_uniform = C - n_local - n_vertex
-        ball_dims = tuple(b.stop - b.start for b in balls)
-
-        def initial():  # a first probe per state, from the shared candidates' distribution
-            at_vertex = (torch.rand(n, 1, generator=g, device=g.device) * (n_vertex + n_uniform)
-                         < n_vertex).to(dev)
-            return [torch.where(at_vertex,
-                                sample_l1_vertices((n,), d, 1.0, generator=g, device=dev),
-                                _unit_l1_ball((n,), d, g, dev)) for d in ball_dims]
-
-        probes = [initial() for _ in range(self.n_init)]
-        queried = [query(z) for z in probes]
-        values, deltas = [q[0] for q in queried], [q[1] for q in queried]
-        share = n_vertex / max(n_vertex + n_uniform, 1)
-        lengthscale = self.lengthscale * self._median(dim, ball_dims, share)
-        for _ in range(self.n_init, self.iterations):
-            Y = torch.stack(values, 1)                                  # (N, i)
-            mean, std = Y.mean(-1, keepdim=True), Y.std(-1, keepdim=True)
-            Yn = (Y - mean) / std.clamp_min(1e-9)
-            Yn = torch.where(std > 1e-9, Yn, torch.zeros_like(Yn))
-            X = [torch.stack([z[k] for z in probes], 1) for k in range(len(balls))]  # (N, i, d)
-            incumbent = Y.argmax(-1)
-            parts = []                         # candidate sets, each a list over balls
-            if n_vertex:                       # random vertices, (c, d) shared by all states
-                parts.append([sample_l1_vertices((n_vertex,), x.shape[-1], 1.0, generator=g,
-                                                 device=dev) for x in X])
-            if n_uniform:                      # uniform in the budget, shared by all states
-                parts.append([_unit_l1_ball((n_uniform,), x.shape[-1], g, dev) for x in X])
-            if n_local:                        # around each state's incumbent, projected
-                local = []
-                for x in X:
-                    e, s = _unit_l1_ball_parts((n, n_local), x.shape[-1], g, dev)
-                    local.append(_project_unit_l1(torch.addcmul(
-                        x[rows, incumbent].unsqueeze(1), e, s.mul_(self.local_radius))))
-                parts.append(local)
-            with torch.no_grad():
-                ucb = []
-                for part in parts:
-                    mu, var = _matern52_posterior(X, Yn, part, lengthscale, 1.0, self.noise)
-                    u = mu + math.sqrt(self.beta) * var.clamp_min(0).sqrt()
-                    # a candidate already probed (posterior variance ~ the noise) would spend
-                    # a query on a known value: vertices are drawn with replacement
-                    ucb.append(torch.where(var > 2 * self.noise, u, torch.full_like(u, -1e9)))
-                pick = torch.cat(ucb, -1).argmax(-1)                    # Alg. 1 line 2
-            z = [_pick(parts, k, pick, rows) for k in range(len(balls))]
-            probes.append(z)                                            # lines 3-4
-            f, delta = query(z)
-            values.append(f)
-            deltas.append(delta)
+        probes, values, deltas = [], [], []       # the memory M (and each probe in raw units)
+        with torch.no_grad():
+            for i in range(self.iterations):
+                if i < self.n_init:               # empty memory: the prior's UCB is constant
+                    z = self._initial(n, ball_dims, dev)
+                else:
+                    parts = self._propose(X, Y.argmax(-1), rows)
+                    ucb = torch.cat([self._ucb(gp, part) for part in parts], -1)  # line 2
+                    z = [_pick(parts, k, ucb.argmax(-1), rows) for k in range(len(balls))]
+                f, delta = f_of(z)                                          # line 3
+                probes.append(z)                                            # line 4
+                values.append(f)
+                deltas.append(delta)
+                if self.n_init <= i + 1 < self.iterations:                  # line 5
+                    X = [torch.stack([p[k] for p in probes], 1) for k in range(len(balls))]
+                    Y = torch.stack(values, 1)                              # (N, i + 1)
+                    gp.condition(X, _standardise(Y))
         Y = torch.stack(values, 1)
         self.last_history = Y.detach()
         best_i = Y.argmax(-1)
         self.last_f = Y[rows, best_i]
         return torch.stack(deltas, 1)[rows, best_i]
 
-    def _median(self, dim: int, ball_dims: tuple[int, ...] | None = None,
-                vertex_frac: float = 0.0) -> float:
-        key = (dim, ball_dims, vertex_frac)
+    def _ucb(self, gp: _ExactGP, part) -> torch.Tensor:
+        """Alg. 1, line 2: ``UCB = mu + sqrt(beta) sigma`` at the candidates ``part``,
+        ``(N, c)``; a candidate already probed (posterior variance ~ the noise) would spend a
+        query on a known value (vertices are drawn with replacement): it gets -1e9."""
+        mu, var = gp.posterior(part)
+        u = mu + math.sqrt(self.beta) * var.clamp_min(0).sqrt()
+        return torch.where(var > 2 * gp.noise, u, torch.full_like(u, -1e9))
+
+    def make_surrogate(self, n: int, lengthscale: float, device) -> _ExactGP:
+        """The GP of Algorithm 1 for ``n`` states, initial lengthscale ``lengthscale`` (in the
+        unit-ball coordinates): :class:`_MaternGP`, or :class:`_FittedGP` if ``fit_steps``.
+
+        The one place a surrogate is chosen. Another one plugs in by overriding this method
+        with an object offering ``condition(x, y)``, ``posterior(xc) -> (mean, var)`` and
+        ``noise`` (:class:`_ExactGP`; ``benchmarks/bench_blackbox_botorch.py`` plugs botorch's
+        ``SingleTaskGP`` this way).
+        """
+        if self.fit_steps:
+            return _FittedGP(n, lengthscale, self.noise, self.fit_steps, device)
+        return _MaternGP(lengthscale, 1.0, self.noise)
+
+    # ------------------------------------------------------------------ candidates
+    def _counts(self) -> tuple[int, int, int]:
+        """Candidates per iteration: ``(vertices, uniform, local)``, summing to ``C``."""
+        C = self.n_candidates
+        n_local = int(round(self.local_frac * C))
+        n_vertex = min(int(round(self.vertex_frac * C)), C - n_local)
+        return n_vertex, C - n_local - n_vertex, n_local
+
+    def _initial(self, n, ball_dims, dev) -> list[torch.Tensor]:
+        """A first probe per state, from the shared candidates' distribution."""
+        g = self.generator
+        n_vertex, n_uniform, _ = self._counts()
+        at_vertex = (torch.rand(n, 1, generator=g, device=g.device) * (n_vertex + n_uniform)
+                     < n_vertex).to(dev)
+        return [torch.where(at_vertex, sample_l1_vertices((n,), d, 1.0, generator=g, device=dev),
+                            _unit_l1_ball((n,), d, g, dev)) for d in ball_dims]
+
+    def _propose(self, X, incumbent, rows) -> list[list[torch.Tensor]]:
+        """This iteration's candidate sets, each a list over balls: random vertices and
+        uniform draws ``(c, d)`` shared by all states, draws around each state's incumbent
+        ``(N, c, d)``."""
+        g, dev = self.generator, rows.device
+        n_vertex, n_uniform, n_local = self._counts()
+        parts = []
+        if n_vertex:
+            parts.append([sample_l1_vertices((n_vertex,), x.shape[-1], 1.0, generator=g,
+                                             device=dev) for x in X])
+        if n_uniform:
+            parts.append([_unit_l1_ball((n_uniform,), x.shape[-1], g, dev) for x in X])
+        if n_local:                        # uniform in a small ball, projected back
+            local = []
+            for x in X:
+                e, s = _unit_l1_ball_parts((rows.shape[0], n_local), x.shape[-1], g, dev)
+                local.append(_project_unit_l1(torch.addcmul(
+                    x[rows, incumbent].unsqueeze(1), e, s.mul_(self.local_radius))))
+            parts.append(local)
+        return parts
+
+    def _median(self, ball_dims: tuple[int, ...], vertex_frac: float) -> float:
+        key = (ball_dims, vertex_frac)
         if key not in self._median_cache:
-            g = torch.Generator().manual_seed(dim)  # the heuristic is a constant of the domain
-            self._median_cache[key] = _median_distance(dim, g, ball_dims=ball_dims,
-                                                       vertex_frac=vertex_frac)
+            # the heuristic is a constant of the domain: a generator of its own
+            g = torch.Generator().manual_seed(sum(ball_dims))
+            self._median_cache[key] = _median_distance(ball_dims, vertex_frac, g)
         return self._median_cache[key]
-
-    def _search_gpytorch(self, flat, obs, clean_action, dims):
-        """The same search with gpytorch models whose hyper-parameters are fitted
-        (``fit_steps > 0``); candidates drawn in the budget's own units."""
-        P, n, dev = self.perturbation, flat.shape[0], flat.device
-        rvec = P.radius_vector(dims, dev)
-        active = (rvec > 0).nonzero().squeeze(-1)
-        scale = rvec[active]
-
-        def z(delta):  # GP input: each ball mapped to the unit L1 ball; inactive coords dropped
-            return delta.index_select(-1, active) / scale
-
-        def query(delta):
-            with torch.no_grad():
-                return self._f(flat, obs, delta, dims, clean_action)
-
-        probes = [P.sample(n, dims, generator=self.generator, device=dev)
-                  for _ in range(self.n_init)]
-        values = [query(d) for d in probes]
-        model, likelihood = self._gp(n, int(active.numel()), dev)
-        for _ in range(self.n_init, self.iterations):
-            X = torch.stack(probes, 1)                         # (N, i, size)
-            Y = torch.stack(values, 1)                         # (N, i)
-            mean, std = Y.mean(-1, keepdim=True), Y.std(-1, keepdim=True)
-            Yn = (Y - mean) / std.clamp_min(1e-9)
-            Yn = torch.where(std > 1e-9, Yn, torch.zeros_like(Yn))
-            Xz = z(X)
-            best = X[torch.arange(n, device=dev), Y.argmax(-1)]  # incumbent (N, size)
-            if self.fit_steps:
-                model.set_train_data(Xz, Yn, strict=False)
-                with torch.enable_grad():
-                    self._fit(model, likelihood, Xz, Yn)
-                model.eval()
-            cand = self._candidates(best, n, dims, dev)         # (N, C, size)
-            with torch.no_grad():
-                mu, var = self._posterior(model, likelihood, Xz, Yn, z(cand))
-                ucb = mu + math.sqrt(self.beta) * var.clamp_min(0).sqrt()
-            pick = cand[torch.arange(n, device=dev), ucb.argmax(-1)]  # Alg. 1 line 2
-            probes.append(pick)                                 # lines 3-4
-            values.append(query(pick))
-        X = torch.stack(probes, 1)
-        Y = torch.stack(values, 1)
-        self.last_history = Y.detach()
-        best_i = Y.argmax(-1)
-        self.last_f = Y[torch.arange(n, device=dev), best_i]
-        return X[torch.arange(n, device=dev), best_i]

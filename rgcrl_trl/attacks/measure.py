@@ -1,7 +1,7 @@
 """Strength and cost of every attack on one policy: mean ``f`` (Eq. 4) and time per batch.
 
-``python -m rgcrl_trl.attacks.measure --random-policy --task Reach`` (or ``--checkpoint PATH``
-once :func:`load_policy` is filled in) rolls the policy out in the env to collect a batch of
+``python -m rgcrl_trl.attacks.measure --random-policy --task Reach`` (or ``--checkpoint PATH``)
+rolls the policy out in the env to collect a batch of
 ``--batch`` (256) states, runs each attack on that batch (after one warm-up call) and prints,
 per attack, the mean and std of ``f`` over the batch (of the last call), the mean wall time
 per batch over ``--repeats`` calls (at least 20 for ``mixed``), that time as a ratio to one
@@ -26,41 +26,13 @@ from collections.abc import Mapping
 import torch
 from tensordict import TensorDictBase
 
+from rgcrl_trl.checkpointing import load_agent
+
 from .base import Attack
 from .factory import make_attack
 from .mixed import MixedAttack
 
-__all__ = ["load_policy", "collect_states", "default_attacks", "measure_attacks", "main"]
-
-
-def load_policy(path: str):
-    """Load ``(actor, critic, normalizer)`` from a recipe checkpoint or a run's ``state.pt``
-    (``weights_only=True``).
-
-    The critic is the first of the loss's twin critics (DDPG's only critic), rebuilt from the
-    loss state dict.
-    """
-    from rgcrl_trl.checkpointing import load_policy_weights
-    from rgcrl_trl.evaluate import load_policy as load_actor
-    from rgcrl_trl.envs import make_env
-    from rgcrl_trl.models import make_actor_critic
-
-    actor, normalizer, cfg = load_actor(path)
-    env = make_env(cfg["env"]["task"], max_episode_steps=cfg["env"]["episode_steps"])
-    _, critic, _ = make_actor_critic(env)
-    critic.module.__dict__["normalizer"] = normalizer  # share the loaded statistics
-    weights = load_policy_weights(path)
-    if "loss" not in weights:
-        raise ValueError(f"{str(path)!r} is a released policy: it holds no critic (the "
-                         f"critic attack needs the run's checkpoint.pt or state.pt)")
-    loss_state = weights["loss"]
-    prefix = "qvalue_network_params."  # TD3 / RGCAC / SAC: twin critics stacked on dim 0
-    critic_state = {k[len(prefix):]: v[0] for k, v in loss_state.items() if k.startswith(prefix)}
-    if not critic_state:  # DDPG (RDDPG-HER): one critic
-        prefix = "value_network_params."
-        critic_state = {k[len(prefix):]: v for k, v in loss_state.items() if k.startswith(prefix)}
-    critic.load_state_dict(critic_state)
-    return actor, critic, normalizer
+__all__ = ["collect_states", "default_attacks", "measure_attacks", "main"]
 
 
 @torch.no_grad()
@@ -152,7 +124,7 @@ def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(prog="python -m rgcrl_trl.attacks.measure",
                                 description=__doc__.split("\n")[0])
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--checkpoint", help="recipe checkpoint (see load_policy)")
+    src.add_argument("--checkpoint", help="recipe checkpoint (rgcrl_trl.checkpointing.load_agent)")
     src.add_argument("--random-policy", action="store_true",
                      help="freshly initialised actor/critic, normaliser fitted on the states")
     p.add_argument("--task", default="Reach")
@@ -174,7 +146,7 @@ def main(argv=None) -> list[dict]:
     torch.manual_seed(args.seed)
     env = make_env(args.task, seed=args.seed)
     if args.checkpoint:
-        actor, critic, normalizer = load_policy(args.checkpoint)
+        actor, critic, normalizer, _ = load_agent(args.checkpoint)
         states = collect_states(env, actor, args.batch)
     else:
         actor, critic, normalizer = make_actor_critic(env)

@@ -45,6 +45,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
+from rgcrl_trl.training import clip_gradients
+
 from .td3 import GoalConditionedTD3Loss
 
 
@@ -205,12 +207,8 @@ class RGCACOptimizationStepper(TD3OptimizationStepper):
 
     def _descend(self, trainer, loss: torch.Tensor, optimizer, clip: bool = True) -> None:
         loss.backward()
-        params = list(self._params(optimizer))
         if clip and trainer.clip_norm is not None:
-            if trainer.clip_grad_norm:
-                torch.nn.utils.clip_grad_norm_(params, trainer.clip_norm)
-            else:
-                torch.nn.utils.clip_grad_value_(params, trainer.clip_norm)
+            clip_gradients(optimizer, trainer.clip_grad_norm, trainer.clip_norm)
         optimizer.step()
         optimizer.zero_grad(set_to_none=self.zero_grad_set_to_none)
 

@@ -1,0 +1,89 @@
+"""One translator from a recipe's ``attack`` config section to an attack of the zoo.
+
+Every user of an ``attack`` section (the RGCRL recipe's loss-side attack, every recipe's
+attacked evaluation, RDDPG-HER's adversarial batches, the Table II protocol and the sweep)
+builds its attack with :func:`attack_from_config`; :func:`make_mixed_attack` is its ``mixed``
+case, the Eq. 3 attack. Sections saved before a field existed build with the default that
+the code of that time used (noted at each ``get``).
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from .factory import ATTACKS, make_attack
+
+__all__ = ["MIXED_KEYS", "attack_from_config", "make_mixed_attack", "scaled_budget"]
+
+#: the ``attack`` config fields that the mixed attack reads.
+MIXED_KEYS = ("delta_m", "delta_a", "omega", "whitebox_steps", "eta", "xi", "step_rule",
+              "step_size", "blackbox_iterations", "ucb_beta")
+
+
+def make_mixed_attack(cfg_attack: Mapping, policy, *, seed: int | None = None, out_key=None):
+    """The mixed attack of Eq. 3 from an ``attack`` config section."""
+    missing = [k for k in MIXED_KEYS if k not in cfg_attack]
+    if missing:
+        raise ValueError(f"the attack config lacks {missing} needed by the mixed attack; "
+                         f"its keys are {sorted(cfg_attack)}")
+    kwargs = {} if out_key is None else {"out_keys": [out_key]}
+    return make_attack(
+        "mixed", policy, seed=seed, delta_m=cfg_attack["delta_m"], delta_a=cfg_attack["delta_a"],
+        omega=cfg_attack["omega"],
+        whitebox={"steps": cfg_attack["whitebox_steps"], "eta": cfg_attack["eta"],
+                  "xi": cfg_attack["xi"], "step_rule": cfg_attack["step_rule"],
+                  "step_size": cfg_attack["step_size"],
+                  "restarts": cfg_attack.get("whitebox_restarts", 1)},
+        blackbox={"iterations": cfg_attack["blackbox_iterations"], "beta": cfg_attack["ucb_beta"],
+                  # sections saved before the field existed ran with the class default, 256
+                  "n_candidates": cfg_attack.get("blackbox_candidates", 256)},
+        **kwargs)
+
+
+def scaled_budget(attack_cfg, scale: float) -> dict:
+    """The ``attack`` section with ``delta_m`` and ``delta_a`` multiplied by ``scale``."""
+    cfg = dict(attack_cfg)
+    for key in ("delta_m", "delta_a"):
+        if key not in cfg:
+            raise ValueError(f"the attack config has no {key!r}; its keys are {sorted(cfg)}")
+        cfg[key] = float(cfg[key]) * scale
+    return cfg
+
+
+def attack_from_config(name: str, policy, attack_cfg, *, scale: float = 1.0,
+                       seed: int | None = None, critic=None, normalizer=None,
+                       eps: float = 0.1, out_key=None):
+    """Attack ``name`` of the zoo at ``scale`` times the budget of an ``attack`` section.
+
+    ``mixed`` is the recipes' Eq. 3 attack (:func:`make_mixed_attack`);
+    ``whitebox``, ``blackbox`` and ``critic`` take that section's step / iteration settings;
+    ``random`` and ``gaussian`` its budgets only. ``pgd`` has no ``Delta`` budget: ``scale``
+    multiplies its L-inf bound ``eps`` (normaliser std units) and it needs ``normalizer``;
+    ``critic`` needs ``critic``. ``out_key``: where the perturbed observation is written
+    (default: over ``observation``).
+    """
+    valid = sorted(ATTACKS)
+    if name not in valid:
+        raise ValueError(f"unknown attack {name!r}; valid attacks are {valid}")
+    if not (scale >= 0 and scale != float("inf")):
+        raise ValueError(f"budget scale must be a finite number >= 0, got {scale!r}")
+    cfg = scaled_budget(attack_cfg, scale)
+    budget = {"delta_m": cfg["delta_m"], "delta_a": cfg["delta_a"]}
+    out = {} if out_key is None else {"out_keys": [out_key]}
+    if name == "mixed":
+        return make_mixed_attack(cfg, policy, seed=seed, out_key=out_key)
+    if name == "pgd":
+        return make_attack("pgd", policy, seed=seed, std=normalizer, eps=eps * scale, **out)
+    steps = {"steps": cfg["whitebox_steps"], "eta": cfg["eta"], "step_rule": cfg["step_rule"],
+             "step_size": cfg["step_size"]} if "whitebox_steps" in cfg else {}
+    if name == "whitebox":
+        return make_attack("whitebox", policy, seed=seed, xi=cfg.get("xi", 0.01),
+                           restarts=cfg.get("whitebox_restarts", 1), **steps, **budget, **out)
+    if name == "critic":
+        return make_attack("critic", policy, seed=seed, critic=critic, **steps, **budget, **out)
+    if name == "blackbox" and "blackbox_iterations" in cfg:
+        return make_attack("blackbox", policy, seed=seed, iterations=cfg["blackbox_iterations"],
+                           beta=cfg["ucb_beta"],
+                           n_candidates=cfg.get("blackbox_candidates", 256), **budget, **out)
+    return make_attack(name, policy, seed=seed, **budget, **out)
+
+

@@ -1,0 +1,100 @@
+"""Figures: Fig. 3 (training curves), Fig. 5 / 6 (test success / robustness bars) and the
+budget curve, as PNGs (matplotlib, the optional extra ``pip install -e .[report]``)."""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+from .pool import _label, pooled
+
+
+def _seeds(n: int) -> str:
+    return f"{n} seed" if n == 1 else f"{n} seeds"
+
+
+def _pyplot():
+    try:
+        import matplotlib
+    except ImportError:
+        raise ImportError("the sweep's figures need matplotlib: pip install -e '.[report]'"
+                          ) from None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_curves(groups: dict, path: Path) -> None:
+    """Fig. 3: clean test success vs epoch, mean ± std over seeds, one panel per task."""
+    plt = _pyplot()
+    tasks = list(dict.fromkeys(t for t, _ in groups))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.5), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for (t, method), g in groups.items():
+            if t != task or not g["curves"]:
+                continue
+            epochs = sorted({e for curve in g["curves"].values() for e, _ in curve})
+            mean, std = [], []
+            for e in epochs:
+                vals = [v for curve in g["curves"].values() for ep, v in curve if ep == e]
+                m, s, _ = pooled(vals)
+                mean.append(m)
+                std.append(s)
+            line, = ax.plot(epochs, mean, label=f"{_label(method)} ({_seeds(len(g['curves']))})")
+            ax.fill_between(epochs, [m - s for m, s in zip(mean, std)],
+                            [m + s for m, s in zip(mean, std)], color=line.get_color(), alpha=0.2)
+        ax.set(title=task, xlabel="epoch", ylabel="success rate (clean test)", ylim=(-0.05, 1.05))
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_bars(rows: Sequence[dict], key: str, path: Path, ylabel: str) -> None:
+    """Fig. 5 (``key="success"``) / Fig. 6 (``"robustness"``): per task, one bar per method
+    (pooled mean, std as error bar), the paper's value as a marker."""
+    plt = _pyplot()
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    by = {(r["task"], r["method"]): r for r in rows}
+    width = 0.8 / max(len(methods), 1)
+    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(tasks) * max(len(methods), 1) / 2, 3.5))
+    for j, m in enumerate(methods):
+        xs = [i + (j - (len(methods) - 1) / 2) * width for i in range(len(tasks))]
+        vals = [by[(t, m)][key] if (t, m) in by else math.nan for t in tasks]
+        errs = [by[(t, m)][f"{key}_std"] if (t, m) in by else 0.0 for t in tasks]
+        ax.bar(xs, vals, width, yerr=errs, capsize=3, label=_label(m))
+        paper = [by[(t, m)][f"paper_{key}"] if (t, m) in by else math.nan for t in tasks]
+        ax.plot(xs, paper, "_", color="black", markersize=14, markeredgewidth=2,
+                label="paper (Table II)" if j == 0 else None)
+    ax.set_xticks(range(len(tasks)), tasks)
+    ax.set_ylabel(ylabel)
+    if key == "success":
+        ax.set_ylim(0, 1.05)
+    ax.legend(fontsize=8, ncol=2, loc="lower center", bbox_to_anchor=(0.5, 1.0))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_budget(rows: Sequence[dict], path: Path) -> None:
+    """Success (top) and robustness (bottom) against the budget multiple, per task."""
+    plt = _pyplot()
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    fig, axes = plt.subplots(2, len(tasks), figsize=(4.5 * len(tasks), 6), squeeze=False)
+    for col, task in enumerate(tasks):
+        for method in dict.fromkeys(r["method"] for r in rows if r["task"] == task):
+            pts = sorted((r for r in rows if r["task"] == task and r["method"] == method),
+                         key=lambda r: r["scale"])
+            xs = [r["scale"] for r in pts]
+            for row, key in enumerate(("success", "robustness")):
+                axes[row][col].errorbar(xs, [r[key] for r in pts],
+                                        yerr=[r[f"{key}_std"] for r in pts], marker="o",
+                                        capsize=3, label=_label(method))
+        axes[0][col].set(title=task, ylabel="success rate (attacked)", ylim=(-0.05, 1.1))
+        axes[1][col].set(xlabel="budget multiple (x delta_m, delta_a)",
+                         ylabel="robustness, Eq. 4 (lower is better)")
+        axes[0][col].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,171 @@
+"""Pooling: per-episode results of every seed pooled per (task, method), Table II as markdown
+and CSV.
+
+Means and stds are *pooled over seeds x episodes* (:func:`pooled`, ``ddof=0``), which is how
+Table II's stds read: its success stds are exactly ``sqrt(p (1 - p))``. :func:`collect` reads
+the runs' eval JSONs and ``summary.json`` s; :func:`table2_rows` and :func:`budget_rows` are the
+rows of ``table2.csv`` and ``budget.csv``; :func:`format_table2` is ``table2.md``.
+"""
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+from .planning import Run, _read_json
+
+LABELS = {"td3_her": "TD3-HER", "sac_her": "SAC-HER", "rddpg_her": "RDDPG-HER", "rgcrl": "RGCRL"}
+
+#: Table II of the paper: (task, method) -> {metric: (mean, std)} under the mixed attack.
+PAPER_TABLE2 = {
+    ("Reach", "td3_her"): {"success": (0.995, 0.071), "robustness": (0.095, 0.058)},
+    ("Reach", "sac_her"): {"success": (0.980, 0.140), "robustness": (0.189, 0.065)},
+    ("Reach", "rddpg_her"): {"success": (1.000, 0.000), "robustness": (0.075, 0.029)},
+    ("Reach", "rgcrl"): {"success": (1.000, 0.000), "robustness": (0.003, 0.002)},
+    ("Push", "td3_her"): {"success": (0.845, 0.362), "robustness": (0.445, 0.132)},
+    ("Push", "sac_her"): {"success": (0.535, 0.499), "robustness": (0.750, 0.241)},
+    ("Push", "rddpg_her"): {"success": (0.835, 0.371), "robustness": (0.368, 0.167)},
+    ("Push", "rgcrl"): {"success": (0.990, 0.100), "robustness": (0.010, 0.005)},
+    ("PickAndPlace", "td3_her"): {"success": (0.145, 0.352), "robustness": (0.365, 0.343)},
+    ("PickAndPlace", "sac_her"): {"success": (0.220, 0.414), "robustness": (0.526, 0.546)},
+    ("PickAndPlace", "rddpg_her"): {"success": (0.215, 0.411), "robustness": (0.425, 0.275)},
+    ("PickAndPlace", "rgcrl"): {"success": (0.945, 0.228), "robustness": (0.092, 0.054)},
+}
+
+
+
+def pooled(values: Sequence[float]) -> tuple[float, float, int]:
+    """``(mean, std, n)`` over all values (``ddof=0``), e.g. every episode of every seed."""
+    n = len(values)
+    if n == 0:
+        return math.nan, math.nan, 0
+    mean = sum(values) / n
+    return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / n), n
+
+
+def _attacked_at(result: dict, scale: float) -> dict | None:
+    return next((r for r in result.get("attacked", []) if r["scale"] == scale), None)
+
+
+def collect(runs: Iterable[Run], attack: str = "mixed") -> dict:
+    """Per ``(task, method)``: seeds, pooled per-episode lists, budget curve, training curves.
+
+    Only runs with an eval JSON (and, for curves, a ``summary.json``) count.
+    """
+    groups: dict[tuple[str, str], dict] = {}
+    for run in runs:
+        g = groups.setdefault((run.task, run.method), {
+            "seeds": [], "clean": [], "success": [], "robustness": [], "budget": {},
+            "curves": {}, "attack_config": None})
+        summary = _read_json(run.summary)
+        if summary.get("curve"):
+            g["curves"][run.seed] = [(row["epoch"], row["eval/success_rate"])
+                                     for row in summary["curve"] if "eval/success_rate" in row]
+        result = _read_json(run.eval_json(attack))
+        if not result:
+            continue
+        g["seeds"].append(run.seed)
+        g["clean"] += result["clean"]["successes"]
+        nominal = _attacked_at(result, 1.0)
+        if nominal is not None:
+            g["success"] += nominal["successes"]
+            g["robustness"] += nominal["robustness_per_episode"]
+            g["attack_config"] = result.get("attack_config")
+        for row in result.get("attacked", []):
+            b = g["budget"].setdefault(row["scale"], {"success": [], "robustness": [],
+                                                      "seeds": 0})
+            b["success"] += row["successes"]
+            b["robustness"] += row["robustness_per_episode"]
+            b["seeds"] += 1
+            b.update({k: row[k] for k in ("delta_m", "delta_a", "eps") if k in row})
+    return groups
+
+
+def table2_rows(groups: dict) -> list[dict]:
+    """One row per ``(task, method)``: pooled clean / attacked success, robustness, paper's."""
+    rows = []
+    for (task, method), g in groups.items():
+        clean, success, robust = pooled(g["clean"]), pooled(g["success"]), pooled(g["robustness"])
+        paper = PAPER_TABLE2.get((task, method), {})
+        p_success = paper.get("success", (math.nan, math.nan))
+        p_robust = paper.get("robustness", (math.nan, math.nan))
+        cfg = g["attack_config"] or {}
+        rows.append({
+            "task": task, "method": method, "seeds": len(g["seeds"]),
+            "seed_list": " ".join(str(s) for s in sorted(g["seeds"])),
+            "episodes": success[2],
+            "clean_success": clean[0], "clean_success_std": clean[1],
+            "success": success[0], "success_std": success[1],
+            "robustness": robust[0], "robustness_std": robust[1],
+            "paper_success": p_success[0], "paper_success_std": p_success[1],
+            "paper_robustness": p_robust[0], "paper_robustness_std": p_robust[1],
+            "delta_m": cfg.get("delta_m", math.nan), "delta_a": cfg.get("delta_a", math.nan),
+        })
+    return rows
+
+
+def budget_rows(groups: dict) -> list[dict]:
+    rows = []
+    for (task, method), g in groups.items():
+        for scale in sorted(g["budget"]):
+            b = g["budget"][scale]
+            s, r = pooled(b["success"]), pooled(b["robustness"])
+            rows.append({"task": task, "method": method, "scale": scale,
+                         "delta_m": b.get("delta_m", math.nan),
+                         "delta_a": b.get("delta_a", math.nan), "seeds": b["seeds"],
+                         "episodes": s[2], "success": s[0], "success_std": s[1],
+                         "robustness": r[0], "robustness_std": r[1]})
+    return rows
+
+
+def _pm(mean: float, std: float) -> str:
+    return "n/a" if math.isnan(mean) else f"{mean:.3f} ± {std:.3f}"
+
+
+def _label(method: str) -> str:
+    return LABELS.get(method, method)
+
+
+def format_table2(rows: Sequence[dict], attack: str = "mixed") -> str:
+    """Markdown: Table II's layout (measured, paper beside it), then the detail table."""
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    by = {(r["task"], r["method"]): r for r in rows}
+    head = "| Task | Metric | " + " | ".join(_label(m) for m in methods) + " |"
+    lines = [f"Table II under the `{attack}` attack: measured (pooled mean ± std over seeds x "
+             "episodes), paper in brackets.", "", head,
+             "|" + " --- |" * (2 + len(methods))]
+    for task in tasks:
+        for i, (metric, key) in enumerate((("Success Rate", "success"),
+                                           ("Robustness", "robustness"))):
+            cells = []
+            for m in methods:
+                r = by.get((task, m))
+                if r is None:
+                    cells.append("")
+                    continue
+                cell = _pm(r[key], r[f"{key}_std"])
+                if not math.isnan(r[f"paper_{key}"]):
+                    cell += f" ({r[f'paper_{key}']:.3f} ± {r[f'paper_{key}_std']:.3f})"
+                cells.append(cell)
+            lines.append(f"| {task if i == 0 else ''} | {metric} | " + " | ".join(cells) + " |")
+    lines += ["", "| task | method | seeds | episodes | clean success | attacked success | "
+              "robustness (Eq. 4) | delta_m | delta_a |", "|" + " --- |" * 9]
+    for r in rows:
+        lines.append(f"| {r['task']} | {_label(r['method'])} | {r['seeds']} ({r['seed_list']}) "
+                     f"| {r['episodes']} | {_pm(r['clean_success'], r['clean_success_std'])} | "
+                     f"{_pm(r['success'], r['success_std'])} | "
+                     f"{_pm(r['robustness'], r['robustness_std'])} | {r['delta_m']:g} | "
+                     f"{r['delta_a']:g} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_csv(rows: Sequence[dict], path: Path) -> None:
+    if not rows:
+        path.write_text("")
+        return
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
