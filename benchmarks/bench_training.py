@@ -295,9 +295,9 @@ def her_times(fills, repeats: int) -> list[dict]:
                                               buffer_transitions=10 * T, batch_size=BATCH))
     if buffer_type is not TensorDictReplayBuffer:
         try:   # the two-step gather on TorchRL's one-tensor-per-key storage (before packing)
-            from rgcrl_trl.her import HERReplayBuffer
+            from rgcrl_trl.her import HindsightReplayBuffer
             from rgcrl_trl.packed_storage import RowPackedTensorStorage  # noqa: F401
-            variants["two-step gather, one tensor per key"] = lambda: HERReplayBuffer(
+            variants["two-step gather, one tensor per key"] = lambda: HindsightReplayBuffer(
                 storage=LazyTensorStorage(10**6 // T), sampler=RandomSampler(),
                 batch_size=BATCH, transform=HERTransform(reward, T))
             name = "make_her_replay_buffer (two-step gather, row-packed storage)"

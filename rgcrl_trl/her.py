@@ -20,12 +20,11 @@ episodes and wraps around one whole episode at a time. Sampling ``B`` elements r
    and, if present, ``("next", "is_success")``.
 
 It returns ``[B]`` transitions. As a plain Transform the cost is O(B * T) gathered by the
-storage plus O(B) here; :class:`HERReplayBuffer` (what :func:`make_her_replay_buffer` builds)
+storage plus O(B) here; :class:`HindsightReplayBuffer` (what :func:`make_her_replay_buffer` builds)
 skips the whole-episode gather and reads the two steps of each episode that relabelling
 needs, O(B), with the same draws and the same result; its storage,
 :class:`~rgcrl_trl.packed_storage.RowPackedTensorStorage`, keeps all keys of a step in one
-row, so each sampled step is one contiguous read (sampling time 1.04x from 1e4 to 1e6
-transitions, against 1.18x with one tensor per key; ``docs/BENCHMARKS.md``). On ``extend``
+row, so each sampled step is one contiguous read (timings: ``docs/BENCHMARKS.md``). On ``extend``
 (the inverse pass) it checks that what is written really is whole episodes of length ``T``.
 
 What it does not do: variable-length episodes (an episode that ends before ``T`` steps is
@@ -195,8 +194,11 @@ class HERTransform(Transform):
                 f"episode_length={self.episode_length}")
 
 
-class HERReplayBuffer(TensorDictReplayBuffer):
+class HindsightReplayBuffer(TensorDictReplayBuffer):
     """``TensorDictReplayBuffer`` of whole episodes whose ``sample`` gathers two steps only.
+
+    (Not ``torchrl.data.HERReplayBuffer``, TorchRL's own and different implementation, which
+    crashes once its storage is full in torchrl 0.15; the name keeps the two apart.)
 
     With exactly one transform, a :class:`HERTransform`, a ``[N, T]`` tensor storage and a
     plain sampler, :meth:`_sample` draws the episode indices from the sampler and lets
@@ -217,9 +219,9 @@ class HERReplayBuffer(TensorDictReplayBuffer):
         transform = self._transform
         if (transform is None or len(transform) != 1 or not isinstance(transform[0], HERTransform)
                 or self._custom_collate or self._sample_unit is not None or self._pin_memory
-                or getattr(self._writer, "tracks_generations", False)
-                or getattr(self._storage, "ndim", 1) != 1
-                or not isinstance(getattr(self._storage, "_storage", None), TensorDictBase)):
+                or getattr(self.writer, "tracks_generations", False)
+                or getattr(self.storage, "ndim", 1) != 1
+                or not isinstance(getattr(self.storage, "_storage", None), TensorDictBase)):
             return None
         return transform[0]
 
@@ -228,12 +230,12 @@ class HERReplayBuffer(TensorDictReplayBuffer):
         if her is None:
             return super()._sample(batch_size)
         with self._replay_lock, self._write_lock:
-            index, info = self._sampler.sample(self._storage, batch_size)
+            index, info = self.sampler.sample(self.storage, batch_size)
             if not (isinstance(index, torch.Tensor) and index.ndim == 1):
-                raise RuntimeError(f"HERReplayBuffer: the sampler returned an index of type "
+                raise RuntimeError(f"HindsightReplayBuffer: the sampler returned an index of type "
                                    f"{type(index).__name__}; expected a 1-D tensor")
             info["index"] = index
-            storage = self._storage
+            storage = self.storage
             packed = storage if getattr(storage, "packed", None) is not None else None
             data = her.sample_from_storage(storage._storage, index, packed)
         return data, info
@@ -249,8 +251,8 @@ def make_her_replay_buffer(
     strategy: str = "future",
     generator: torch.Generator | None = None,
     prefetch: int | None = None,
-) -> HERReplayBuffer:
-    """A :class:`HERReplayBuffer` of whole episodes with :class:`HERTransform` attached.
+) -> HindsightReplayBuffer:
+    """A :class:`HindsightReplayBuffer` of whole episodes with :class:`HERTransform` attached.
 
     ``buffer_transitions`` counts transitions (Table I: 1e6); the storage holds
     ``buffer_transitions // episode_length`` episodes.
@@ -265,7 +267,7 @@ def make_her_replay_buffer(
         )
     if not (isinstance(batch_size, int) and batch_size > 0):
         raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
-    return HERReplayBuffer(
+    return HindsightReplayBuffer(
         storage=RowPackedTensorStorage(n_episodes),   # all keys of a step in one row
         sampler=RandomSampler(),
         batch_size=batch_size,

@@ -3,12 +3,12 @@
 TorchRL's :class:`~torchrl.data.LazyTensorStorage` allocates one tensor per key, so reading
 ``B`` random transitions touches ``B`` random rows of each of the ~17 keys an episode has
 (observation, goals, action, reward, flags, their ``next`` copies): at 1e6 transitions
-these are ~17 cache misses per transition, and HER sampling grew 1.23x from 1e4 to 1e6
-transitions (``docs/BENCHMARKS.md``). :class:`RowPackedTensorStorage` allocates instead one
+these are ~17 cache misses per transition, and HER sampling slows as the buffer grows
+(measured in ``docs/BENCHMARKS.md``). :class:`RowPackedTensorStorage` allocates instead one
 ``uint8`` buffer of shape ``[max_size, *element_shape, row_bytes]`` and exposes every key as a
 typed, strided view into its own byte range of the row. Writes (``set``, ``extend``) go
 through the views as usual, so the storage behaves as a ``LazyTensorStorage``; readers that
-know the layout (:meth:`gather`, used by :class:`rgcrl_trl.her.HERReplayBuffer`) fetch all
+know the layout (:meth:`gather`, used by :class:`rgcrl_trl.her.HindsightReplayBuffer`) fetch all
 keys of a transition with one ``index_select`` of ~230 contiguous bytes.
 
 The layout is fixed by the first element written (keys sorted by element size, largest

@@ -147,14 +147,14 @@ def test_two_step_gather_equals_the_transform_path(strategy, n_episodes):
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
     from torchrl.data.replay_buffers import RandomSampler
 
-    from rgcrl_trl.her import HERReplayBuffer
+    from rgcrl_trl.her import HindsightReplayBuffer
 
     fast = filled(n_episodes, capacity=5, strategy=strategy, batch=300)
     ref = TensorDictReplayBuffer(storage=LazyTensorStorage(5), sampler=RandomSampler(),
                                  batch_size=300, transform=HERTransform(REWARD, T, strategy=strategy))
     for e in range(n_episodes):
         ref.extend(episode(e).unsqueeze(0))
-    assert isinstance(fast, HERReplayBuffer) and fast._her() is not None
+    assert isinstance(fast, HindsightReplayBuffer) and fast._her() is not None
     assert fast._storage.packed is not None   # the one-row-per-step gather is the one tested
     for seed in range(3):
         torch.manual_seed(seed)

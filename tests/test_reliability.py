@@ -45,8 +45,9 @@ def _wait_for_new_state(path, after=0.0, proc=None, timeout=120.0):
 @pytest.mark.slow
 def test_stop_kill_resume_repeats_the_uninterrupted_run(tmp_path):
     """SIGTERM -> clean stop with state.pt (exit 3); resume; SIGKILL after the next periodic
-    state.pt; resume again: the run completes its 300 env steps with the same weights, counters
-    and curve as an uninterrupted run, and logs to the same wandb run."""
+    state.pt; resume again: the run completes its 300 env steps with the same weights, counters,
+    curve and final (clean and attacked) evaluation as an uninterrupted run, and logs to the
+    same wandb run."""
     load_recipe("td3_her").main([*RUN, f"logger.out_dir={tmp_path / 'ref'}", "logger.exp_name=run"])
     ref = load_checkpoint(tmp_path / "ref" / "run" / "checkpoint.pt")
 
@@ -76,9 +77,13 @@ def test_stop_kill_resume_repeats_the_uninterrupted_run(tmp_path):
     assert got["counters"] == ref["counters"]
     for key in ref["loss"]:
         assert torch.equal(got["loss"][key], ref["loss"][key]), key
-    ref_curve = json.loads((tmp_path / "ref" / "run" / "summary.json").read_text())["curve"]
+    ref_summary = json.loads((tmp_path / "ref" / "run" / "summary.json").read_text())
     assert [r["train/loss_qvalue"] for r in summary["curve"]] == \
-        [r["train/loss_qvalue"] for r in ref_curve]
+        [r["train/loss_qvalue"] for r in ref_summary["curve"]]
+    # the final evaluation, clean and attacked, depends on the weights and the test seed only
+    # (issue 17: before, f differed after a SIGKILL and resume: 0.00271 against 0.00287)
+    assert "eval_attacked/robustness" in summary["final"]
+    assert summary["final"] == ref_summary["final"]
     assert not state.exists()  # checkpoint.keep_state=false: deleted once the run completed
     runs = {p.name.rsplit("-", 1)[-1] for p in (out / "run" / "wandb").glob("offline-run-*")}
     assert len(runs) == 1, runs  # three processes, one wandb run id

@@ -38,7 +38,7 @@ Choices (the paper gives none of them; defaults in brackets):
   determined and it dominates the cost. Both evaluate the UCB from the marginal variance
   (tested equal to gpytorch's own q=1 posterior); gpytorch's ``model(x)`` builds the joint
   ``C x C`` test covariance. botorch's ``SingleTaskGP`` + ``UpperConfidenceBound`` plugged
-  into the same loop make the same picks but make the attack 3.5-5x slower
+  into the same loop make the same picks but make the attack several times slower
   (``benchmarks/bench_blackbox_botorch.py``, ``docs/attacks.md``), so botorch is not used.
 * Acquisition [``beta=2.0``]: ``UCB(Delta) = mu(Delta) + sqrt(beta) sigma(Delta)`` (botorch's
   ``UpperConfidenceBound`` definition), maximised over a fresh candidate set per iteration
@@ -119,7 +119,7 @@ def _project_unit_l1(x: torch.Tensor) -> torch.Tensor:
     :func:`~rgcrl_trl.attacks.perturbation.project_l1_ball`: ``theta`` is the mean excess
     over 1 of the entries above the current ``theta``; the active set only shrinks, so it
     stops after at most ``d`` passes (2-4 here) at the exact threshold. Same result up to
-    float rounding (``tests/test_attacks.py``), about 1.7x faster on ``(32768, 19)``.
+    float rounding (``tests/test_attacks.py``), and faster on these small dimensions.
     """
     a = x.abs()
     s = a.sum(-1, keepdim=True)
