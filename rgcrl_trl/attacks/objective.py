@@ -25,7 +25,12 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-__all__ = ["PolicyDivergence"]
+__all__ = ["PolicyDivergence", "action_divergence"]
+
+
+def action_divergence(action: torch.Tensor, action_perturbed: torch.Tensor) -> torch.Tensor:
+    """Eq. 4 on two actions: ``||pi(s||g) - pi(s~||g)||_2`` over the last dimension."""
+    return torch.linalg.vector_norm(action - action_perturbed, dim=-1)
 
 
 class PolicyDivergence:
@@ -89,4 +94,4 @@ class PolicyDivergence:
                  clean_action: torch.Tensor | None = None) -> torch.Tensor:
         if clean_action is None:
             clean_action = self.action(tensordict)
-        return torch.linalg.vector_norm(clean_action - self.action(tensordict, perturbed), dim=-1)
+        return action_divergence(clean_action, self.action(tensordict, perturbed))

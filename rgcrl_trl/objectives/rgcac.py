@@ -45,6 +45,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
+from rgcrl_trl.attacks.objective import action_divergence
 from rgcrl_trl.training import clip_gradients
 
 from .td3 import GoalConditionedTD3Loss
@@ -121,7 +122,7 @@ class RGCACLoss(GoalConditionedTD3Loss):
         # the clean and the perturbed observation go through the actor as one batch of 2B
         both = self.policy(torch.cat([obs, obs_perturbed]), torch.cat([goal, goal]))
         action, action_perturbed = both.chunk(2)
-        return action, torch.linalg.vector_norm(action - action_perturbed, dim=-1)   # Eq. 4
+        return action, action_divergence(action, action_perturbed)                # Eq. 4
 
     def _inputs(self, tensordict: TensorDictBase):
         """Normalised ``(s, s~, g)`` of the batch."""
