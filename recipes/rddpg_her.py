@@ -24,7 +24,7 @@ from rgcrl_trl.config import ConfigError, load_config, validate
 from rgcrl_trl.objectives.rddpg import AdversarialObservations
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
                                 make_trainer, register_standard_hooks, setup_run, train, cli, trainable)
-from rgcrl_trl.training import SummedLossStepper
+from rgcrl_trl.steppers import SummedLossStepper
 
 CONFIG = Path(__file__).with_name("config_rddpg_her.yaml")
 

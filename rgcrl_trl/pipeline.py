@@ -19,8 +19,9 @@ from rgcrl_trl.envs import goal_reward_fn, make_env
 from rgcrl_trl.attacks.config import make_mixed_attack  # noqa: F401 (recipes' import)
 from rgcrl_trl.rollouts import evaluate_policy, evaluate_under_attack
 from rgcrl_trl.her import make_her_replay_buffer
+from rgcrl_trl.logger import cfg_to_dict, make_logger
 from rgcrl_trl.training import (EpisodeReplay, EpochEvaluation, FinalArtifacts, NormalizerHook,
-                                TrainLog, cfg_to_dict, make_logger)
+                                TrainLog)
 from rgcrl_trl.safety import NonFiniteGuard, find_optimizers
 from rgcrl_trl.trainer_access import (optim_count, registered_modules, run_shutdown_hooks,
                                       stop_requested)

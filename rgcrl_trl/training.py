@@ -1,4 +1,4 @@
-"""Trainer hooks and factories shared by every recipe (paper, Algorithm 2's outer loops).
+"""Trainer hooks shared by every recipe (paper, Algorithm 2's outer loops).
 
 A recipe builds a :class:`torchrl.trainers.Trainer` whose collector yields one whole episode
 per batch (``frames_per_batch = T``) and whose ``optim_steps_per_batch`` is ``L``, the
@@ -21,18 +21,19 @@ Target networks are updated after every learning step (Algorithm 2, line 18):
 """
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 from typing import Any, Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.trainers import OptimizationStepper, ReplayBufferTrainer, Trainer, TrainerHookBase
+from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase
 
 from rgcrl_trl.checkpointing import (CHECKPOINT_FORMAT, STATE_FILE, atomic_torch_save,  # noqa: F401
                                      atomic_write_json, load_checkpoint)
+from rgcrl_trl.logger import cfg_to_dict  # noqa: F401 (a public name here before)
 from rgcrl_trl.rollouts import evaluate_policy
+from rgcrl_trl.steppers import SummedLossStepper  # noqa: F401 (a public name here before)
 
 
 class NormalizerHook(TrainerHookBase):
@@ -288,91 +289,3 @@ class FinalArtifacts(TrainerHookBase):
 
     def register(self, trainer: Trainer, name: str = "final_artifacts"):
         trainer.register_op("shutdown", self)
-
-
-def make_logger(cfg, run_dir: Path, exp_name: str, wandb_id: str | None = None):
-    """torchrl logger from ``cfg.logger``: wandb (offline by default), csv, or none.
-
-    ``wandb_id`` continues that wandb run (a resumed training logs to the run it started)."""
-    backend = cfg.logger.backend
-    if backend == "none":
-        return None
-    if backend == "csv":
-        from torchrl.record.loggers import CSVLogger
-        return CSVLogger(exp_name=exp_name, log_dir=str(run_dir))
-    from torchrl.record.loggers import WandbLogger
-    os.environ.setdefault("WANDB_SILENT", "true")
-    def make(run_id):
-        return WandbLogger(exp_name=exp_name, offline=cfg.logger.mode == "offline",
-                           save_dir=str(run_dir), project=cfg.logger.project,
-                           config=dict(cfg_to_dict(cfg)), log_env_packages=False, id=run_id)
-
-    # a killed run's wandb-core process keeps its run id "in use" for a few seconds after the
-    # kill: a resume started at once waits for it, then falls back to a new run id
-    for attempt in range(WANDB_RESUME_TRIES):
-        try:
-            return make(wandb_id)
-        except Exception as err:  # wandb's ServerResponseError
-            if wandb_id is None or "in use" not in str(err):
-                raise
-            time.sleep(2.0)
-    print(f"[wandb] run id {wandb_id} still in use after {2 * WANDB_RESUME_TRIES} s; "
-          "logging the resumed run to a new wandb run", flush=True)
-    return make(None)
-
-
-WANDB_RESUME_TRIES = 15
-
-
-def cfg_to_dict(cfg) -> dict:
-    from omegaconf import OmegaConf
-    return OmegaConf.to_container(cfg, resolve=True)
-
-
-def clip_gradients(optimizer: torch.optim.Optimizer, clip_grad_norm: bool,
-                   clip_norm: float | None) -> float:
-    """The gradient norm of the optimiser's parameters, clipped as a torchrl Trainer's
-    ``clip_grad_norm`` / ``clip_norm`` say (by norm, or by value when ``clip_grad_norm`` is
-    false); the norm before clipping is returned."""
-    params = [p for group in optimizer.param_groups for p in group["params"]]
-    if clip_grad_norm and clip_norm is not None:
-        return float(torch.nn.utils.clip_grad_norm_(params, clip_norm))
-    grads = [p.grad.detach().pow(2).sum() for p in params if p.grad is not None]
-    norm = float(torch.stack(grads).sum().sqrt()) if grads else 0.0
-    if clip_norm is not None:
-        torch.nn.utils.clip_grad_value_(params, clip_norm)
-    return norm
-
-
-class SummedLossStepper(OptimizationStepper):
-    """One optimiser step on the sum of a loss's ``loss_*`` entries, with its own optimiser.
-
-    TorchRL's :class:`~torchrl.trainers.DefaultOptimizationStepper` does the same with
-    ``trainer.optimizer``; this one owns the optimiser (typically one Adam with a parameter
-    group, and learning rate, per network: actor, critic, SAC's temperature) so that
-    :func:`rgcrl_trl.pipeline.make_trainer` needs none, and checkpoints its state. Right for
-    losses whose terms touch disjoint parameters (TorchRL's ``SACLoss`` and ``DDPGLoss``
-    detach the critic in the actor loss and the log-probability in the temperature loss),
-    where one backward of the sum equals one backward per term. Returns the loss's detached
-    scalar outputs plus ``grad_norm`` (clipped when the trainer's ``clip_norm`` is set).
-    """
-
-    def __init__(self, optimizer: torch.optim.Optimizer, zero_grad_set_to_none: bool = True):
-        self.optimizer = optimizer
-        self.zero_grad_set_to_none = zero_grad_set_to_none
-
-    def step(self, trainer: Trainer, sub_batch: TensorDictBase) -> TensorDictBase:
-        losses = trainer.compute_loss(sub_batch)
-        sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
-        grad_norm = clip_gradients(self.optimizer, trainer.clip_grad_norm, trainer.clip_norm)
-        self.optimizer.step()
-        self.optimizer.zero_grad(set_to_none=self.zero_grad_set_to_none)
-        out = {k: v.detach() for k, v in losses.items() if v.numel() == 1}  # scalars only
-        out["grad_norm"] = torch.tensor(grad_norm)
-        return TensorDict(out, [])
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"optimizer": self.optimizer.state_dict()}
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self.optimizer.load_state_dict(state_dict["optimizer"])

@@ -46,7 +46,7 @@ from torch import nn
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from rgcrl_trl.attacks.objective import action_divergence
-from rgcrl_trl.training import clip_gradients
+from rgcrl_trl.steppers import clip_gradients
 
 from .td3 import GoalConditionedTD3Loss
 
