@@ -38,7 +38,7 @@ import torch
 from rgcrl_trl.attacks.config import MIXED_KEYS, attack_from_config, scaled_budget  # noqa: F401
 from rgcrl_trl.checkpointing import load_agent, load_policy  # noqa: F401
 from rgcrl_trl.protocol import (CLEAN_NAMES, DEFAULT_SEED, attack_names,  # noqa: F401
-                                evaluate_checkpoint, parse_scales, summarize)
+                                evaluate_checkpoint, is_attack_name, parse_scales, summarize)
 from rgcrl_trl.rollouts import DIVERGENCE_KEY, evaluate_policy, evaluate_under_attack  # noqa: F401
 
 
@@ -52,7 +52,8 @@ def main(argv=None) -> dict:
     parser.add_argument("checkpoint", help="a run's checkpoint.pt, or the state.pt of a run in "
                                            "progress or stopped (its current networks)")
     parser.add_argument("--attack", default="none",
-                        help=f"one of {attack_names()} (default none: clean only); the budget "
+                        help=f"one of {attack_names()}, or learned:<adversary checkpoint> "
+                             f"(recipes/adversary.py) (default none: clean only); the budget "
                              f"is the checkpoint's own `attack` section")
     parser.add_argument("--budget-scales", default="1",
                         help="comma-separated multiples of delta_m and delta_a (default 1)")
@@ -70,8 +71,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--json", default=None, help="also write the full result to this file")
     args = parser.parse_args(argv)
 
-    if args.attack not in attack_names():
-        parser.error(f"unknown attack {args.attack!r}; valid attacks are {attack_names()}")
+    if not is_attack_name(args.attack):
+        parser.error(f"unknown attack {args.attack!r}; valid attacks are {attack_names()} or "
+                     f"learned:<adversary checkpoint that exists>")
     try:
         scales = parse_scales(args.budget_scales)
     except ValueError as err:

@@ -12,17 +12,18 @@ sweep gives each training seed its own).
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import torch
 
 from rgcrl_trl.attacks import ATTACKS
-from rgcrl_trl.attacks.config import attack_from_config, scaled_budget
+from rgcrl_trl.attacks.config import LEARNED_PREFIX, attack_from_config, scaled_budget
 from rgcrl_trl.checkpointing import load_agent, load_policy
 from rgcrl_trl.envs import make_env
 from rgcrl_trl.rollouts import evaluate_policy, evaluate_under_attack
 
-__all__ = ["CLEAN_NAMES", "DEFAULT_SEED", "attack_names", "evaluate_checkpoint", "parse_scales",
-           "summarize"]
+__all__ = ["CLEAN_NAMES", "DEFAULT_SEED", "attack_names", "evaluate_checkpoint", "is_attack_name",
+           "parse_scales", "summarize"]
 
 #: ``--attack`` values: no attack (clean only) or any attack of the zoo.
 CLEAN_NAMES = ("none", "clean")
@@ -30,8 +31,17 @@ DEFAULT_SEED = 123_456
 
 
 def attack_names() -> list[str]:
-    """Valid ``--attack`` values: ``none``/``clean`` and the zoo's names."""
+    """Valid ``--attack`` values: ``none``/``clean`` and the zoo's names (and
+    ``learned:<path>``, see :func:`is_attack_name`)."""
     return [*CLEAN_NAMES, *sorted(ATTACKS)]
+
+
+def is_attack_name(name: str) -> bool:
+    """A valid ``--attack``: one of :func:`attack_names`, or ``learned:<path>`` naming an
+    existing adversary checkpoint (``recipes/adversary.py``)."""
+    if str(name).startswith(LEARNED_PREFIX):
+        return Path(name[len(LEARNED_PREFIX):]).is_file()
+    return name in attack_names()
 
 
 def _pooled(values) -> tuple[float, float]:
@@ -57,8 +67,9 @@ def evaluate_checkpoint(checkpoint, *, attack: str = "mixed", budget_scales=(1.0
     mean, std over episodes (``ddof=0``, as Table II) and the per-episode lists.
     """
     names = attack_names()
-    if attack not in names:
-        raise ValueError(f"unknown attack {attack!r}; valid attacks are {names}")
+    if not is_attack_name(attack):
+        raise ValueError(f"unknown attack {attack!r}; valid attacks are {names} or "
+                         f"{LEARNED_PREFIX}<adversary checkpoint that exists>")
     for label, n in (("episodes", episodes), ("budget_episodes", budget_episodes)):
         if n is not None and not (isinstance(n, int) and not isinstance(n, bool) and n > 0):
             raise ValueError(f"{label} must be a positive int, got {n!r}")

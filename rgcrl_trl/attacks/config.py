@@ -12,8 +12,10 @@ from collections.abc import Mapping
 
 from .factory import ATTACKS, make_attack
 
-__all__ = ["MIXED_KEYS", "attack_from_config", "make_mixed_attack", "scaled_budget"]
+__all__ = ["LEARNED_PREFIX", "MIXED_KEYS", "attack_from_config", "make_mixed_attack", "scaled_budget"]
 
+#: ``learned:<path>``: the adversary trained by ``recipes/adversary.py`` (its checkpoint)
+LEARNED_PREFIX = "learned:"
 #: the ``attack`` config fields that the mixed attack reads.
 MIXED_KEYS = ("delta_m", "delta_a", "omega", "whitebox_steps", "eta", "xi", "step_rule",
               "step_size", "blackbox_iterations", "ucb_beta")
@@ -62,10 +64,18 @@ def attack_from_config(name: str, policy, attack_cfg, *, scale: float = 1.0,
     (default: over ``observation``).
     """
     valid = sorted(ATTACKS)
-    if name not in valid:
-        raise ValueError(f"unknown attack {name!r}; valid attacks are {valid}")
+    if not (str(name).startswith(LEARNED_PREFIX) or name in valid):
+        raise ValueError(f"unknown attack {name!r}; valid attacks are {valid} or "
+                         f"{LEARNED_PREFIX}<adversary checkpoint>")
     if not (scale >= 0 and scale != float("inf")):
         raise ValueError(f"budget scale must be a finite number >= 0, got {scale!r}")
+    if str(name).startswith(LEARNED_PREFIX):        # recipes/adversary.py's policy
+        from .learned import LearnedAttack, load_adversary
+
+        budget = scaled_budget(attack_cfg, scale)
+        adversary, _ = load_adversary(name[len(LEARNED_PREFIX):])
+        return LearnedAttack(policy, adversary, budget["delta_m"], budget["delta_a"], seed=seed,
+                             **({} if out_key is None else {"out_keys": [out_key]}))
     cfg = scaled_budget(attack_cfg, scale)
     budget = {"delta_m": cfg["delta_m"], "delta_a": cfg["delta_a"]}
     out = {} if out_key is None else {"out_keys": [out_key]}

@@ -1,0 +1,107 @@
+"""A learned adversary against a frozen victim (SA-MDP / SA-RL's optimal attack), by TD3.
+
+    python recipes/adversary.py adversary.victim=models/Reach/td3_her_s0.pt collector.epochs=10
+    python -m rgcrl_trl.evaluate models/Reach/td3_her_s0.pt \
+        --attack learned:runs/adversary_Reach_s0/checkpoint.pt
+
+The adversary observes the victim's clean ``(s, g)`` and outputs ``u in [-1, 1]^(2d)``; the
+env (:class:`~rgcrl_trl.attacks.learned.AdversaryMDP`) turns it into a perturbation inside the
+L1 balls of the ``attack`` section (times ``adversary.budget_scale``), lets the victim act on
+the perturbed observation, and rewards the adversary with the victim's failure (+1 per step
+not at the goal). Everything else is TD3-HER's recipe without hindsight relabelling: config,
+seeds, envs, agent, loss, collector, buffer, optimisers, trainer, train. The per-epoch
+evaluation ``eval/success_rate`` is the victim's success under the adversary (lower is a
+stronger adversary).
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import torch
+from torchrl.envs import TransformedEnv
+from torchrl.objectives import SoftUpdate
+from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
+
+from rgcrl_trl.attacks.learned import AdversaryMDP
+from rgcrl_trl.attacks.perturbation import PerturbationSet
+from rgcrl_trl.checkpointing import load_policy
+from rgcrl_trl.config import ConfigError, load_config, validate
+from rgcrl_trl.envs import make_env
+from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
+from rgcrl_trl.pipeline import (eval_seed, make_agent, make_buffer, make_collector, make_trainer,
+                                register_standard_hooks, setup_run, train, cli, trainable)
+
+CONFIG = Path(__file__).with_name("config_adversary.yaml")
+
+
+def validate_adversary(cfg):
+    """:func:`validate` plus the ``adversary`` section; the task is the victim's."""
+    validate(cfg)
+    victim = cfg.adversary.victim
+    if not victim or not Path(victim).is_file():
+        raise ConfigError(f"adversary.victim={victim!r} is invalid: must name a policy file "
+                          f"(models/<task>/<method>_s<seed>.pt) or a run's checkpoint.pt")
+    scale = cfg.adversary.budget_scale
+    if not scale > 0:
+        raise ConfigError(f"adversary.budget_scale={scale!r} is invalid: must be > 0")
+    return cfg
+
+
+def make_adversary_envs(cfg, victim):
+    """``(train_env, eval_env)``: the victim's task wrapped in the adversary's MDP."""
+    P = PerturbationSet(cfg.attack.delta_m * cfg.adversary.budget_scale,
+                        cfg.attack.delta_a * cfg.adversary.budget_scale)
+    T = cfg.env.episode_steps
+    return tuple(TransformedEnv(make_env(cfg.env.task, seed=seed, max_episode_steps=T),
+                                AdversaryMDP(victim, P))
+                 for seed in (cfg.env.seed, eval_seed(cfg)))
+
+
+def main(overrides=None):
+    # 1. config (the task is the victim's), seeds, run directory, logger
+    cfg = validate_adversary(load_config(CONFIG, overrides))
+    victim, _, victim_cfg = load_policy(cfg.adversary.victim)
+    if cfg.env.task != victim_cfg["env"]["task"]:
+        raise ConfigError(f"env.task={cfg.env.task!r} is not the victim's task "
+                          f"{victim_cfg['env']['task']!r}: pass env.task="
+                          f"{victim_cfg['env']['task']}")
+    run_dir, logger = setup_run(cfg, "adversary")
+
+    # 2. the adversary's MDP around the frozen victim; the adversary's actor and critics
+    env, eval_env = make_adversary_envs(cfg, victim)
+    actor, critic, normalizer, behaviour = make_agent(cfg, env)
+
+    # 3. TD3 (clipped double-Q, target smoothing), as TD3-HER
+    loss = GoalConditionedTD3Loss(actor, critic, action_spec=env.full_action_spec["action"],
+                                  num_qvalue_nets=2, policy_noise=cfg.optim.policy_noise,
+                                  noise_clip=cfg.optim.noise_clip, loss_function="l2")
+    loss.make_value_estimator(gamma=cfg.optim.gamma)
+    target_update = SoftUpdate(loss, tau=cfg.optim.tau)
+
+    # 4. collector and replay buffer (whole episodes, no relabelling: replay.relabel_ratio=0)
+    collector = make_collector(cfg, env, behaviour)
+    buffer = make_buffer(cfg, env)
+
+    # 5. optimisers, TD3's delayed actor update
+    optim_actor = torch.optim.Adam(trainable(loss.actor_network_params), lr=cfg.optim.lr_actor,
+                                   fused=True)
+    optim_critic = torch.optim.Adam(trainable(loss.qvalue_network_params),
+                                    lr=cfg.optim.lr_critic, fused=True)
+    stepper = TD3OptimizationStepper(optim_actor, optim_critic,
+                                     policy_update_delay=cfg.optim.policy_delay)
+
+    # 6. trainer and hooks; eval/success_rate is the victim's success under the adversary
+    trainer = make_trainer(cfg, collector, loss, stepper, logger)
+    evaluation = register_standard_hooks(
+        trainer, cfg, eval_env=eval_env, actor=actor, normalizer=normalizer, buffer=buffer,
+        target_update=target_update, run_dir=run_dir, logger=logger,
+        modules={"loss": loss, "stepper": stepper})
+
+    # 7. train
+    train(trainer)
+    return evaluation
+
+
+if __name__ == "__main__":
+    sys.exit(cli(main, sys.argv[1:]))

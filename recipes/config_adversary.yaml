@@ -1,0 +1,12 @@
+# A learned adversary (SA-MDP's optimal adversary) against a frozen victim: TD3 on the
+# adversary's MDP (rgcrl_trl.attacks.learned.AdversaryMDP). Every field of config_td3_her.yaml
+# applies, with these changes:
+#   python recipes/adversary.py adversary.victim=models/Reach/td3_her_s0.pt collector.epochs=10
+_base_: config_td3_her.yaml
+adversary:
+  victim: ""               # the victim: a released policy (models/...) or a run's checkpoint.pt / state.pt (required)
+  budget_scale: 1.0        # multiple of the attack section's delta_m, delta_a the adversary may use
+replay:
+  relabel_ratio: 0.0       # no hindsight relabelling: a relabelled goal would change the victim's task
+eval:
+  attacked: false          # the evaluation is the victim's success under this adversary (eval/success_rate)

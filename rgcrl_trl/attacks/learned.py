@@ -1,0 +1,146 @@
+"""A learned adversary (SA-MDP's optimal adversary, Zhang et al. 2020/2021), goal-conditioned.
+
+The adversary is a policy ``nu(s || g) = u in [-1, 1]^(2d)`` that perturbs what a *frozen*
+victim observes, inside the same L1 balls as every attack of the zoo (Eq. 5):
+``Delta - Delta_bar = project(r * u)`` per ball (``r`` its radius; :meth:`PerturbationSet.
+project`, the exact Euclidean projection onto the ball, is its last layer), then
+``s~ = Delta^m * s + Delta^a`` and the victim acts on ``(s~, g)``.
+
+* :class:`AdversaryMDP` is the adversary's MDP as a TorchRL env Transform around the
+  victim's env: the env's action becomes ``u``; before each step the victim's action on
+  ``(s~, g)`` is computed and sent to the simulator; the reward is the negated victim reward
+  (with panda-gym's sparse reward: +1 for every step the victim is not at the goal, 0 when
+  it is). Any off-policy learner of this library trains on it (``recipes/adversary.py``:
+  TD3, no hindsight relabelling: relabelling would change the victim's task).
+* :class:`LearnedAttack` is the trained adversary as an attack of the zoo (``--attack
+  learned:<path>`` in :mod:`rgcrl_trl.evaluate` and the sweep).
+
+What it does not do: the adversary observes the clean state and goal only (not the victim's
+action or its own past perturbations), it does not perturb the goal, and it is trained
+against one victim (it is not a universal adversary).
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Bounded, Composite
+from torchrl.envs.transforms import Transform
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from .base import DeltaAttack
+from .perturbation import PerturbationSet
+
+__all__ = ["AdversaryMDP", "LearnedAttack", "adversary_delta", "load_adversary"]
+
+
+def adversary_delta(u: torch.Tensor, perturbation: PerturbationSet, dims) -> torch.Tensor:
+    """``Delta - Delta_bar`` of an adversary output ``u in [-1, 1]^(2d)``: every ball's
+    block scaled by its radius, then projected onto the ball (always feasible)."""
+    radius = perturbation.radius_vector(dims, device=u.device, dtype=u.dtype)
+    return perturbation.project(u * radius, dims)
+
+
+class AdversaryMDP(Transform):
+    """The adversary's MDP around ``env``: action ``u``, the victim acting on ``s~``.
+
+    Args:
+        victim: the frozen victim policy (reads ``obs_key`` and the goal, writes
+            ``action``); it is run deterministically and without gradients.
+        perturbation: the :class:`PerturbationSet` (budgets) of the adversary.
+        obs_key: the observation the adversary perturbs (default ``"observation"``).
+
+    The transformed env's ``action`` is the adversary's ``u`` (``Bounded(-1, 1)`` of size
+    ``2 * d``). ``victim=None`` builds the specs only (to load a trained adversary).
+    """
+
+    def __init__(self, victim, perturbation: PerturbationSet, *, obs_key: NestedKey = "observation"):
+        super().__init__(in_keys=[], out_keys=[], in_keys_inv=["action"], out_keys_inv=["action"])
+        self.__dict__["victim"] = victim          # frozen; not a submodule (no parameters here)
+        self.perturbation = perturbation
+        self.obs_key = obs_key
+
+    def _dims(self, obs: torch.Tensor) -> tuple[int]:
+        return (obs.shape[-1],)
+
+    def transform_action_spec(self, action_spec):
+        if self.parent is None:
+            raise RuntimeError("AdversaryMDP must be appended to a TransformedEnv")
+        d = self.parent.observation_spec[self.obs_key].shape[-1]
+        size = self.perturbation.size((d,))
+        composite = isinstance(action_spec, Composite)
+        leaf = action_spec["action"] if composite else action_spec
+        u_spec = Bounded(-1.0, 1.0, shape=(*leaf.shape[:-1], size), dtype=leaf.dtype,
+                         device=leaf.device)
+        if not composite:
+            return u_spec
+        action_spec = action_spec.clone()
+        action_spec["action"] = u_spec
+        return action_spec
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        u = tensordict.get("action")
+        obs = tensordict.get(self.obs_key)
+        dims = self._dims(obs)
+        delta = adversary_delta(u.clamp(-1, 1), self.perturbation, dims)
+        perturbed = self.perturbation.apply({self.obs_key: obs}, delta, dims)[self.obs_key]
+        victim_in = tensordict.select(*self.victim.in_keys, strict=False).clone(False)
+        victim_in.set(self.obs_key, perturbed)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = self.victim(victim_in).get("action")
+        tensordict = tensordict.clone(False)
+        tensordict.set("action", action)
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        next_tensordict.set("reward", -next_tensordict.get("reward"))   # the victim's failure
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
+
+
+class LearnedAttack(DeltaAttack):
+    """A trained adversary policy as an attack: ``Delta - Delta_bar = project(r * nu(s||g))``.
+
+    Args:
+        policy: the victim (for ``f``, Eq. 4, and the interface of every attack).
+        adversary: the adversary's actor (reads the clean observation and the goal, writes
+            ``action`` = ``u``).
+        delta_m, delta_a / perturbation, keys: as :class:`DeltaAttack` (one key only).
+    """
+
+    def __init__(self, policy, adversary, delta_m: float = 0.05, delta_a: float = 0.01,
+                 **kwargs):
+        super().__init__(policy, delta_m, delta_a, **kwargs)
+        if len(self.perturbation.keys) != 1:
+            raise ValueError("LearnedAttack perturbs one observation key")
+        self.__dict__["adversary"] = adversary
+
+    def _search(self, flat, obs, clean_action, dims) -> torch.Tensor:
+        key = self.perturbation.keys[0]
+        td = TensorDict({k: flat.get(k) for k in self.adversary.in_keys}, flat.batch_size)
+        td.set(key, obs[key])
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            u = self.adversary(td).get("action")
+        return adversary_delta(u.clamp(-1, 1), self.perturbation, dims)
+
+
+def load_adversary(path):
+    """``(adversary actor, config)`` of a ``recipes/adversary.py`` run's ``checkpoint.pt`` (or
+    ``state.pt``), read with ``weights_only=True``."""
+    from torchrl.envs import TransformedEnv
+
+    from rgcrl_trl.checkpointing import load_policy, load_policy_weights
+    from rgcrl_trl.envs import make_env
+
+    cfg = load_policy_weights(path)["config"]
+    if "adversary" not in cfg:
+        raise ValueError(f"{str(path)!r} is not a learned adversary (a checkpoint of "
+                         f"recipes/adversary.py)")
+    scale = float(cfg["adversary"]["budget_scale"])
+    P = PerturbationSet(cfg["attack"]["delta_m"] * scale, cfg["attack"]["delta_a"] * scale)
+    env = TransformedEnv(make_env(cfg["env"]["task"], max_episode_steps=cfg["env"]["episode_steps"]),
+                         AdversaryMDP(None, P))
+    actor, _, cfg = load_policy(path, env)
+    return actor, cfg

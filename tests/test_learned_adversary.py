@@ -1,0 +1,97 @@
+"""The learned adversary: its MDP around a frozen victim, its recipe, and --attack learned:."""
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from rgcrl_trl.attacks.learned import AdversaryMDP, LearnedAttack, adversary_delta
+from rgcrl_trl.attacks.perturbation import PerturbationSet
+from rgcrl_trl.config import ConfigError
+from rgcrl_trl.envs import make_env
+from rgcrl_trl.models import make_actor_critic
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["collector.epochs=1", "collector.episodes_per_epoch=2", "collector.learning_steps=2",
+        "eval.final_episodes=1", "eval.episodes=1", "replay.batch_size=16",
+        "logger.backend=none", "logger.progress_bar=false"]
+
+
+def recipe(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "recipes" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_adversary_outputs_map_into_both_balls():
+    P = PerturbationSet(0.01, 0.02)
+    u = torch.rand(64, 12, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    delta = adversary_delta(u, P, (6,))
+    assert bool(P.is_feasible(delta, (6,)).all())
+    small = adversary_delta(torch.full((1, 12), 0.1), P, (6,))   # inside: only scaled by r
+    torch.testing.assert_close(small, torch.cat([torch.full((1, 6), 0.001),
+                                                 torch.full((1, 6), 0.002)], -1))
+
+
+def test_the_adversary_mdp_steps_the_victim_on_the_perturbed_observation():
+    """The env's action is u (2d); the simulator receives the victim's action on
+    (Delta^m s + Delta^a, g); the reward is the victim's failure (+1 per step off the goal)."""
+    torch.manual_seed(0)
+    base = make_env("Reach", seed=3)
+    victim, _, _ = make_actor_critic(base)
+    P = PerturbationSet(0.05, 0.05)
+    env = TransformedEnv(base, AdversaryMDP(victim, P))
+    check_env_specs(env)
+    assert env.full_action_spec["action"].shape == (12,)
+    td = env.reset()
+    u = torch.rand(12) * 2 - 1
+    obs = td["observation"]
+    s_tilde = P.apply({"observation": obs}, adversary_delta(u, P, (6,)), (6,))["observation"]
+    expected = victim(TensorDict({"observation": s_tilde, "desired_goal": td["desired_goal"]},
+                                 []))["action"]
+    ref = make_env("Reach", seed=3)                 # the same episode, stepped with that action
+    ref.reset()
+    ref_next = ref.step(TensorDict({"action": expected.detach()}, []))["next"]
+    out = env.step(td.set("action", u))
+    torch.testing.assert_close(out["next", "observation"], ref_next["observation"])
+    assert out["next", "reward"].item() == -ref_next["reward"].item()
+    assert out["action"].shape == (12,)              # the rollout keeps the adversary's action
+
+
+@pytest.mark.slow
+def test_adversary_recipe_trains_and_its_policy_attacks(tmp_path):
+    """A tiny victim, a tiny adversary run, then the Table II protocol under learned:<path>:
+    the learned attack stays in the budget and reports success and f."""
+    from rgcrl_trl.checkpointing import load_policy
+    from rgcrl_trl.protocol import evaluate_checkpoint
+
+    recipe("td3_her").main([*TINY, f"logger.out_dir={tmp_path}", "logger.exp_name=victim"])
+    victim = tmp_path / "victim" / "checkpoint.pt"
+    recipe("adversary").main([*TINY, f"adversary.victim={victim}", f"logger.out_dir={tmp_path}",
+                              "logger.exp_name=adv"])
+    adv = tmp_path / "adv" / "checkpoint.pt"
+    assert adv.is_file()
+    result = evaluate_checkpoint(victim, attack=f"learned:{adv}", episodes=2, seed=5)
+    row = result["attacked"][0]
+    assert row["episodes"] == 2 and 0 <= row["success_rate"] <= 1 and row["robustness"] > 0
+    from rgcrl_trl.attacks.learned import load_adversary
+    adversary, cfg = load_adversary(adv)
+    actor, _, _ = load_policy(victim)
+    attack = LearnedAttack(actor, adversary, 0.0015, 0.0015, seed=0)
+    td = make_env("Reach", seed=0).reset().expand(8).clone()
+    td["observation"] = td["observation"] + torch.randn(8, 6) * 0.05
+    attack(td)
+    assert bool(attack.perturbation.is_feasible(attack.last_delta, (6,)).all())
+    with pytest.raises(ValueError, match="not a learned adversary"):
+        load_adversary(victim)
+
+
+def test_adversary_recipe_needs_a_victim(tmp_path):
+    with pytest.raises(ConfigError, match="adversary.victim"):
+        recipe("adversary").main([*TINY, f"logger.out_dir={tmp_path}"])
+    with pytest.raises(ConfigError, match="adversary.victim"):
+        recipe("adversary").main([*TINY, "adversary.victim=/no/such.pt", f"logger.out_dir={tmp_path}"])
