@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 from torchrl.objectives import SoftUpdate
 
-from rgcrl_trl.attacks.config import make_mixed_attack
+from rgcrl_trl.attacks.config import attack_from_config
 from rgcrl_trl.config import load_config, validate_rgcrl
 from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
@@ -45,9 +45,11 @@ def main(overrides=None):
     loss.make_value_estimator(gamma=cfg.optim.gamma)
     target_update = SoftUpdate(loss, tau=cfg.optim.tau)
 
-    # 4. the loss-side mixed attack: writes loss.tensor_keys.perturbed_observation
-    attack = make_mixed_attack(cfg.attack, actor, seed=cfg.env.seed,
-                               out_key=loss.tensor_keys.perturbed_observation)
+    # 4. the loss-side attack (rgcac.train_attack: the mixed attack of Eq. 3 by default),
+    #    writing loss.tensor_keys.perturbed_observation
+    attack = attack_from_config(cfg.rgcac.train_attack, actor, cfg.attack, seed=cfg.env.seed,
+                                normalizer=normalizer,
+                                out_key=loss.tensor_keys.perturbed_observation)
 
     # 5. collector (one episode per batch), HER buffer of whole episodes
     collector = make_collector(cfg, env, behaviour)

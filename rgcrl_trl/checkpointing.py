@@ -166,11 +166,19 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
+#: fields added to the configs after runs were saved, with the value that reproduces what
+#: those runs did: a saved config without the field resumes when the current value is it
+ADDED_FIELDS = {"rgcac.train_attack": "mixed"}
+
+
 def config_differences(saved: dict, current: dict) -> list[str]:
-    """``key: saved -> current`` for every field that differs, except :data:`RESUMABLE_OVERRIDES`."""
+    """``key: saved -> current`` for every field that differs, except :data:`RESUMABLE_OVERRIDES`
+    and the :data:`ADDED_FIELDS` that a saved config lacks and the current one has at their
+    old behaviour."""
     a, b = _flatten(saved), _flatten(current)
     return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b))
-            if k not in RESUMABLE_OVERRIDES and not _same_value(k, a.get(k), b.get(k))]
+            if k not in RESUMABLE_OVERRIDES and not _same_value(k, a.get(k), b.get(k))
+            and not (k not in a and k in ADDED_FIELDS and b.get(k) == ADDED_FIELDS[k])]
 
 
 def _same_value(key: str, saved, current) -> bool:

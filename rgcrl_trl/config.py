@@ -134,7 +134,12 @@ def validate_rgcrl(cfg: DictConfig) -> DictConfig:
     """:func:`validate` plus the RGCAC and attack sections."""
     validate(cfg)
     _check(cfg.rgcac.beta >= 0, "rgcac.beta", cfg.rgcac.beta, "must be >= 0")
-    _check(cfg.rgcac.lr_lambda > 0, "rgcac.lr_lambda", cfg.rgcac.lr_lambda, "must be > 0")
+    _check(cfg.rgcac.lr_lambda >= 0, "rgcac.lr_lambda", cfg.rgcac.lr_lambda,
+           "must be >= 0 (0: lambda fixed at rgcac.lambda_init)")
+    from rgcrl_trl.attacks import ATTACKS
+    _check(cfg.rgcac.train_attack in ATTACKS and cfg.rgcac.train_attack != "critic",
+           "rgcac.train_attack", cfg.rgcac.train_attack,
+           f"must be an attack of the zoo that needs no critic: {sorted(set(ATTACKS) - {'critic'})}")
     _check(0 < cfg.rgcac.lambda_min <= cfg.rgcac.lambda_init <= cfg.rgcac.lambda_max,
            "rgcac.lambda_init", cfg.rgcac.lambda_init,
            "need 0 < rgcac.lambda_min <= rgcac.lambda_init <= rgcac.lambda_max")

@@ -206,6 +206,9 @@ def test_bad_input_fails_before_work(override, field):
 @pytest.mark.parametrize("override, field", [
     (["rgcac.beta=-0.1"], "rgcac.beta"),
     (["rgcac.lambda_init=0"], "rgcac.lambda_init"),
+    (["rgcac.lr_lambda=-0.001"], "rgcac.lr_lambda"),
+    (["rgcac.train_attack=critic"], "rgcac.train_attack"),
+    (["rgcac.train_attack=nonsense"], "rgcac.train_attack"),
 ])
 def test_bad_rgcrl_input_fails_before_work(override, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
@@ -347,3 +350,29 @@ def test_a_run_trained_by_another_process_is_refused_until_it_dies(tmp_path):
     lock_run_dir(run)   # free now
     lock_run_dir(run)   # and re-entrant in the process that holds it
     release_run_locks()
+
+
+def test_a_config_saved_before_a_field_was_added_resumes_at_its_old_behaviour():
+    from rgcrl_trl.checkpointing import config_differences
+
+    saved = {"rgcac": {"beta": 0.015}}
+    assert config_differences(saved, {"rgcac": {"beta": 0.015, "train_attack": "mixed"}}) == []
+    assert config_differences(saved, {"rgcac": {"beta": 0.015, "train_attack": "random"}}) == \
+        ["rgcac.train_attack: None -> 'random'"]
+
+
+def test_every_ablation_variant_is_a_valid_rgcrl_config():
+    """sota-check/ablations.py: each variant's overrides load and validate (no typo waits
+    for a training to fail), and the variants differ from each other."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("ablations", ROOT / "sota-check" / "ablations.py")
+    ablations = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ablations)
+    configs = {}
+    for name, overrides in ablations.VARIANTS.items():
+        cfg = validate_rgcrl(load_config(RGCRL_CFG, overrides))
+        configs[name] = (cfg.attack.omega, cfg.rgcac.lr_lambda, cfg.rgcac.lambda_init,
+                         cfg.rgcac.beta, cfg.rgcac.train_attack)
+    assert len(set(configs.values())) == len(configs)
+    assert configs["fixed_lambda10"][1:3] == (0.0, 10.0)
