@@ -360,19 +360,3 @@ def test_a_config_saved_before_a_field_was_added_resumes_at_its_old_behaviour():
     assert config_differences(saved, {"rgcac": {"beta": 0.015, "train_attack": "random"}}) == \
         ["rgcac.train_attack: None -> 'random'"]
 
-
-def test_every_ablation_variant_is_a_valid_rgcrl_config():
-    """sota-check/ablations.py: each variant's overrides load and validate (no typo waits
-    for a training to fail), and the variants differ from each other."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("ablations", ROOT / "sota-check" / "ablations.py")
-    ablations = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(ablations)
-    configs = {}
-    for name, overrides in ablations.VARIANTS.items():
-        cfg = validate_rgcrl(load_config(RGCRL_CFG, overrides))
-        configs[name] = (cfg.attack.omega, cfg.rgcac.lr_lambda, cfg.rgcac.lambda_init,
-                         cfg.rgcac.beta, cfg.rgcac.train_attack)
-    assert len(set(configs.values())) == len(configs)
-    assert configs["fixed_lambda10"][1:3] == (0.0, 10.0)

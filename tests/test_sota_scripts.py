@@ -1,0 +1,43 @@
+"""The sota-check scripts' fast parts: the ablation variants' configs, the audit's table."""
+import importlib.util
+from pathlib import Path
+
+from rgcrl_trl.config import load_config, validate_rgcrl
+
+ROOT = Path(__file__).resolve().parents[1]
+RGCRL_CFG = ROOT / "recipes" / "config_rgcrl.yaml"
+
+
+def script(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "sota-check" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_every_ablation_variant_is_a_valid_rgcrl_config():
+    """sota-check/ablations.py: each variant's overrides load and validate (no typo waits
+    for a training to fail), and the variants differ from each other."""
+    ablations = script("ablations")
+    configs = {}
+    for name, overrides in ablations.VARIANTS.items():
+        cfg = validate_rgcrl(load_config(RGCRL_CFG, overrides))
+        configs[name] = (cfg.attack.omega, cfg.rgcac.lr_lambda, cfg.rgcac.lambda_init,
+                         cfg.rgcac.beta, cfg.rgcac.train_attack)
+    assert len(set(configs.values())) == len(configs)
+    assert configs["fixed_lambda10"][1:3] == (0.0, 10.0)
+
+
+def test_audit_table_pools_seeds_and_gives_the_ratio():
+    audit = script("audit")
+
+    def ev(successes, f):
+        return {"attacked": [{"successes": successes, "robustness_per_episode": f}]}
+    results = {("td3_her", "mixed"): [ev([1.0, 1.0], [0.08, 0.10]), ev([1.0, 0.0], [0.12, 0.10])],
+               ("rgcrl", "mixed"): [ev([1.0, 1.0], [0.01, 0.01])]}
+    text = audit.table(results, ["mixed", "random"])
+    rows = {line.split("|")[1].strip(): line for line in text.splitlines()[2:]}
+    assert "| 2 | 0.750 | 0.1000 ± 0.0141 | - | - |" in rows["td3_her"]
+    assert rows["td3_her f / RGCRL f"].count("|") == rows["td3_her"].count("|")
+    assert "10.0x" in rows["td3_her f / RGCRL f"]
+    assert [m for m, _, _ in audit.models("Reach")][:1] == ["rddpg_her"]
