@@ -97,7 +97,9 @@ keep in the repository. Load one with `rgcrl_trl.evaluate.load_policy(path)` or 
 with `torch.load(weights_only=True)`). Written by `python -m rgcrl_trl.export`; this table by
 `python -m rgcrl_trl.export --index models`. The figures are the run's Table II evaluation
 (100 test episodes, test seed 123456 + seed, the attack of `recipes/config_<method>.yaml` at
-the time of export; robustness = mean over steps of Eq. 4).
+the time of export; robustness = mean over steps of Eq. 4). A `*_partial.pt` file holds the
+networks of a run that had not finished (its `state.pt`; the env steps say how far): not a
+Table II policy.
 
 | file | task | method | seed | commit | env steps | clean success | attacked success | robustness (f) | attack, budget |
 | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |
