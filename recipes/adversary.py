@@ -18,7 +18,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import torch
 from torchrl.envs import TransformedEnv
 from torchrl.objectives import SoftUpdate
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
@@ -29,8 +28,9 @@ from rgcrl_trl.checkpointing import load_policy
 from rgcrl_trl.config import ConfigError, load_config, validate
 from rgcrl_trl.envs import make_env
 from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
-from rgcrl_trl.pipeline import (eval_seed, make_agent, make_buffer, make_collector, make_trainer,
-                                register_standard_hooks, setup_run, train, cli, trainable)
+from rgcrl_trl.pipeline import (eval_seed, make_agent, make_buffer, make_collector,
+                                make_td3_optimizers, make_trainer, register_standard_hooks,
+                                setup_run, td3_loss_kwargs, train, cli)
 
 CONFIG = Path(__file__).with_name("config_adversary.yaml")
 
@@ -73,9 +73,7 @@ def main(overrides=None):
     actor, critic, normalizer, behaviour = make_agent(cfg, env)
 
     # 3. TD3 (clipped double-Q, target smoothing), as TD3-HER
-    loss = GoalConditionedTD3Loss(actor, critic, action_spec=env.full_action_spec["action"],
-                                  num_qvalue_nets=2, policy_noise=cfg.optim.policy_noise,
-                                  noise_clip=cfg.optim.noise_clip, loss_function="l2")
+    loss = GoalConditionedTD3Loss(actor, critic, loss_function="l2", **td3_loss_kwargs(cfg, env))
     loss.make_value_estimator(gamma=cfg.optim.gamma)
     target_update = SoftUpdate(loss, tau=cfg.optim.tau)
 
@@ -84,10 +82,7 @@ def main(overrides=None):
     buffer = make_buffer(cfg, env)
 
     # 5. optimisers, TD3's delayed actor update
-    optim_actor = torch.optim.Adam(trainable(loss.actor_network_params), lr=cfg.optim.lr_actor,
-                                   fused=True)
-    optim_critic = torch.optim.Adam(trainable(loss.qvalue_network_params),
-                                    lr=cfg.optim.lr_critic, fused=True)
+    optim_actor, optim_critic = make_td3_optimizers(cfg, loss)
     stepper = TD3OptimizationStepper(optim_actor, optim_critic,
                                      policy_update_delay=cfg.optim.policy_delay)
 

@@ -21,8 +21,8 @@ from rgcrl_trl.attacks.config import attack_from_config
 from rgcrl_trl.config import load_config, validate_rgcrl
 from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
-                                make_trainer, register_standard_hooks, train, cli, setup_run,
-                                trainable)
+                                make_td3_optimizers, make_trainer, register_standard_hooks,
+                                setup_run, td3_loss_kwargs, train, cli)
 
 CONFIG = Path(__file__).with_name("config_rgcrl.yaml")
 
@@ -37,9 +37,7 @@ def main(overrides=None):
     actor, critic, normalizer, behaviour = make_agent(cfg, env)
 
     # 3. loss: TD3 critics (Eq. 13-18) + robust actor (Eq. 24-25) + dual variable (Eq. 26)
-    loss = RGCACLoss(actor, critic, action_spec=env.full_action_spec["action"],
-                     num_qvalue_nets=2, policy_noise=cfg.optim.policy_noise,
-                     noise_clip=cfg.optim.noise_clip, beta=cfg.rgcac.beta,
+    loss = RGCACLoss(actor, critic, **td3_loss_kwargs(cfg, env), beta=cfg.rgcac.beta,
                      lambda_init=cfg.rgcac.lambda_init, lambda_min=cfg.rgcac.lambda_min,
                      lambda_max=cfg.rgcac.lambda_max)
     loss.make_value_estimator(gamma=cfg.optim.gamma)
@@ -57,10 +55,7 @@ def main(overrides=None):
 
     # 6. optimisers (critic, actor, dual variable) and Algorithm 2's learning step, in order:
     #    attack -> critic -> (every policy_delay steps) actor -> lambda
-    optim_actor = torch.optim.Adam(trainable(loss.actor_network_params), lr=cfg.optim.lr_actor,
-                                   fused=True)
-    optim_critic = torch.optim.Adam(trainable(loss.qvalue_network_params),
-                                    lr=cfg.optim.lr_critic, fused=True)
+    optim_actor, optim_critic = make_td3_optimizers(cfg, loss)
     optim_lambda = torch.optim.Adam([loss.log_lambda], lr=cfg.rgcac.lr_lambda, fused=True)
     stepper = RGCACOptimizationStepper(optim_actor, optim_critic, optim_lambda, attack=attack,
                                        policy_update_delay=cfg.optim.policy_delay)

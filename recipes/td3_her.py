@@ -13,15 +13,14 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import torch
 from torchrl.objectives import SoftUpdate
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from rgcrl_trl.config import load_config, validate
 from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
-                                make_trainer, register_standard_hooks, setup_run, train, cli,
-                                trainable)
+                                make_td3_optimizers, make_trainer, register_standard_hooks,
+                                setup_run, td3_loss_kwargs, train, cli)
 
 CONFIG = Path(__file__).with_name("config_td3_her.yaml")
 
@@ -37,9 +36,7 @@ def main(overrides=None):
 
     # 3. loss: clipped double-Q with target policy smoothing (Eq. 14-17), L2 critic loss
     #    (TorchRL's TD3Loss, its twin critics evaluated as one stacked network)
-    loss = GoalConditionedTD3Loss(actor, critic, action_spec=env.full_action_spec["action"],
-                                  num_qvalue_nets=2, policy_noise=cfg.optim.policy_noise,
-                                  noise_clip=cfg.optim.noise_clip, loss_function="l2")
+    loss = GoalConditionedTD3Loss(actor, critic, loss_function="l2", **td3_loss_kwargs(cfg, env))
     loss.make_value_estimator(gamma=cfg.optim.gamma)
     target_update = SoftUpdate(loss, tau=cfg.optim.tau)
 
@@ -48,10 +45,7 @@ def main(overrides=None):
     buffer = make_buffer(cfg, env)
 
     # 5. optimisers: one per network; TD3's delayed actor update
-    optim_actor = torch.optim.Adam(trainable(loss.actor_network_params), lr=cfg.optim.lr_actor,
-                                   fused=True)
-    optim_critic = torch.optim.Adam(trainable(loss.qvalue_network_params),
-                                    lr=cfg.optim.lr_critic, fused=True)
+    optim_actor, optim_critic = make_td3_optimizers(cfg, loss)
     stepper = TD3OptimizationStepper(optim_actor, optim_critic,
                                      policy_update_delay=cfg.optim.policy_delay)
 

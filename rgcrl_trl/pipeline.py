@@ -105,6 +105,21 @@ def trainable(params):
     return [p for p in params.values(True, True) if p.requires_grad]
 
 
+def td3_loss_kwargs(cfg, env) -> dict:
+    """The TD3Loss arguments every TD3-based recipe shares: twin critics, target smoothing."""
+    return {"action_spec": env.full_action_spec["action"], "num_qvalue_nets": 2,
+            "policy_noise": cfg.optim.policy_noise, "noise_clip": cfg.optim.noise_clip}
+
+
+def make_td3_optimizers(cfg, loss):
+    """``(optim_actor, optim_critic)``: fused Adam on the loss's actor and critic parameters
+    at Table I's rates."""
+    return (torch.optim.Adam(trainable(loss.actor_network_params), lr=cfg.optim.lr_actor,
+                             fused=True),
+            torch.optim.Adam(trainable(loss.qvalue_network_params), lr=cfg.optim.lr_critic,
+                             fused=True))
+
+
 def make_trainer(cfg, collector, loss, stepper, logger) -> Trainer:
     """A torchrl Trainer running ``L = collector.learning_steps`` steps after each episode."""
     return Trainer(collector=collector, total_frames=total_frames(cfg), frame_skip=1,
