@@ -1,7 +1,4 @@
 """The learned adversary: its MDP around a frozen victim, its recipe, and --attack learned:."""
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
 from tensordict import TensorDict
@@ -13,18 +10,11 @@ from rgcrl_trl.attacks.perturbation import PerturbationSet
 from rgcrl_trl.config import ConfigError
 from rgcrl_trl.envs import make_env
 from rgcrl_trl.models import make_actor_critic
+from test_recipes import load_recipe as recipe
 
-ROOT = Path(__file__).resolve().parents[1]
 TINY = ["collector.epochs=1", "collector.episodes_per_epoch=2", "collector.learning_steps=2",
         "eval.final_episodes=1", "eval.episodes=1", "replay.batch_size=16",
         "logger.backend=none", "logger.progress_bar=false"]
-
-
-def recipe(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "recipes" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_adversary_outputs_map_into_both_balls():
