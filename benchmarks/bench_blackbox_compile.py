@@ -24,7 +24,8 @@ def parts_from_u(u, d):
 
 
 def project_fixed(x):
-    """blackbox._project_unit_l1 with a fixed number of passes (no data-dependent exit)."""
+    """``perturbation.project_l1_ball`` (unit radius, float32) with a fixed number of passes
+    (no data-dependent exit), so that the compiler sees one graph."""
     a = x.abs()
     s = a.sum(-1, keepdim=True)
     theta = (s - 1) / a.shape[-1]

@@ -100,14 +100,7 @@ class NonFiniteGuard(TrainerHookBase):
 
     def _make_grad_check(self, opt_name: str):
         def check(optimizer, args, kwargs) -> None:
-            bad_param = None
-            for group in optimizer.param_groups:
-                for p in group["params"]:
-                    if p.grad is not None and not torch.isfinite(p.grad).all():
-                        bad_param = self._names[opt_name].get(id(p), "?")
-                        break
-                if bad_param:
-                    break
+            bad_param = _first_nonfinite_grad(optimizer, self._names[opt_name])
             if bad_param is None and self._bad_loss is None:
                 return
             if self.mode == "raise":
@@ -139,6 +132,25 @@ class NonFiniteGuard(TrainerHookBase):
             return output
 
         trainer.compute_loss = checked_compute_loss
+
+
+def _first_nonfinite_grad(optimizer: torch.optim.Optimizer, names: dict[int, str]) -> str | None:
+    """The name of the first parameter whose gradient holds a NaN or inf, else ``None``.
+
+    One fused 2-norm over all gradients (``torch.nn.utils.get_total_norm``) decides: it is
+    NaN or inf exactly when some element is, or when finite gradients overflow float32 (then
+    the per-parameter scan below finds nothing and the step goes on). ``isfinite(g).all()``
+    on every parameter, the scan that names the culprit, runs only when the norm is not
+    finite (its cost: ``docs/BENCHMARKS.md``, session 7)."""
+    grads = [p.grad for group in optimizer.param_groups for p in group["params"]
+             if p.grad is not None]
+    if not grads or torch.isfinite(torch.nn.utils.get_total_norm(grads)):
+        return None
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            if p.grad is not None and not torch.isfinite(p.grad).all():
+                return names.get(id(p), "?")
+    return None
 
 
 def _named_params(optimizer: torch.optim.Optimizer):

@@ -359,16 +359,6 @@ def test_blockwise_matern_posterior_matches_gpytorch():
     torch.testing.assert_close(var2, var, atol=1e-5, rtol=1e-4)
 
 
-@given(d=st.integers(1, 25), n=st.integers(1, 40), seed=st.integers(0, 2**16),
-       scale=st.floats(0.1, 5.0))
-@settings(max_examples=60, deadline=None)
-def test_michelot_projection_equals_sort_projection(d, n, seed, scale):
-    from rgcrl_trl.attacks.blackbox import _project_unit_l1
-
-    x = torch.randn(n, 3, d, generator=torch.Generator().manual_seed(seed)) * scale
-    torch.testing.assert_close(_project_unit_l1(x), project_l1_ball(x, 1.0), atol=1e-6, rtol=1e-5)
-
-
 def test_unit_ball_draws_are_uniform_in_the_ball():
     from rgcrl_trl.attacks.blackbox import _unit_l1_ball
 

@@ -159,6 +159,21 @@ def test_nonfinite_gradient_raises_naming_optimiser_and_parameter():
         opt.step()
 
 
+def test_gradient_check_names_nan_and_passes_large_finite_gradients():
+    """The fused-norm check: a NaN in one element is found and named; finite gradients whose
+    squared norm overflows float32 are not mistaken for non-finite ones."""
+    compute, loss, opt, _ = _guarded("raise")
+    compute(torch.tensor([1.0, 2.0]))["loss_critic"].backward()
+    loss.w.grad.copy_(torch.tensor([3e38, -3e38]))   # finite; the 2-norm overflows to inf
+    opt.step()
+    assert torch.isfinite(loss.w).all()
+    opt.zero_grad()
+    compute(torch.tensor([1.0, 2.0]))["loss_critic"].backward()
+    loss.w.grad[0] = float("nan")
+    with pytest.raises(NonFiniteError, match=r"gradient of w "):
+        opt.step()
+
+
 def test_skip_mode_drops_the_step_and_counts_it():
     compute, loss, opt, guard = _guarded("skip")
     compute(torch.tensor([1.0, float("nan")]))["loss_critic"].backward()

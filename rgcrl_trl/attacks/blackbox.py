@@ -66,7 +66,7 @@ import torch
 from .base import DeltaAttack
 from .surrogate import (_BatchGP, _ExactGP, _FittedGP, _MaternGP,  # noqa: F401
                         _matern52_posterior, _standardise)
-from .perturbation import sample_l1_ball, sample_l1_vertices
+from .perturbation import project_l1_ball, sample_l1_ball, sample_l1_vertices
 
 __all__ = ["BlackBoxAttack"]
 
@@ -110,29 +110,6 @@ def _unit_l1_ball(shape, d: int, generator: torch.Generator, device=None) -> tor
     """``(*shape, d)`` points uniform in the unit L1 ball (:func:`_unit_l1_ball_parts`)."""
     e, s = _unit_l1_ball_parts(shape, d, generator, device)
     return e.mul_(s)
-
-
-def _project_unit_l1(x: torch.Tensor) -> torch.Tensor:
-    """Exact Euclidean projection of every row onto the unit L1 ball (last dim).
-
-    Michelot's (1986) fixed point instead of the sort of
-    :func:`~rgcrl_trl.attacks.perturbation.project_l1_ball`: ``theta`` is the mean excess
-    over 1 of the entries above the current ``theta``; the active set only shrinks, so it
-    stops after at most ``d`` passes (2-4 here) at the exact threshold. Same result up to
-    float rounding (``tests/test_attacks.py``), and faster on these small dimensions.
-    """
-    a = x.abs()
-    s = a.sum(-1, keepdim=True)
-    theta = (s - 1) / a.shape[-1]
-    active = a > theta
-    for _ in range(a.shape[-1]):
-        theta = (torch.where(active, a, 0).sum(-1, keepdim=True) - 1) / \
-            active.sum(-1, keepdim=True).clamp_min(1)
-        now = a > theta
-        if torch.equal(now, active):
-            break
-        active = now
-    return torch.where(s > 1, (a - theta).clamp_min_(0).copysign_(x), x)
 
 
 def _pick(parts: list[list[torch.Tensor]], k: int, pick: torch.Tensor, rows: torch.Tensor
@@ -301,8 +278,8 @@ class BlackBoxAttack(DeltaAttack):
             local = []
             for x in X:
                 e, s = _unit_l1_ball_parts((rows.shape[0], n_local), x.shape[-1], g, dev)
-                local.append(_project_unit_l1(torch.addcmul(
-                    x[rows, incumbent].unsqueeze(1), e, s.mul_(self.local_radius))))
+                local.append(project_l1_ball(torch.addcmul(
+                    x[rows, incumbent].unsqueeze(1), e, s.mul_(self.local_radius)), 1.0))
             parts.append(local)
         return parts
 

@@ -14,9 +14,9 @@ stored as its *deviation* from the reference, one flat tensor per sample::
 one multiplicative and one additive block per perturbed key ``k`` (default: ``observation``
 only). Each block has its own ball: with several keys the budgets apply per key, not jointly.
 
-:func:`project_l1_ball` is the exact Euclidean projection onto an L1 ball (sort-based, Duchi et
-al. 2008, "Efficient projections onto the l1-ball for learning in high dimensions", Fig. 1),
-batched over any leading shape. :func:`sample_l1_ball` draws uniformly inside (or on) a ball.
+:func:`project_l1_ball` is the exact Euclidean projection onto an L1 ball (Michelot 1986, "A
+finite algorithm for finding the projection of a point onto the canonical simplex of R^n"),
+batched over any leading shape, and the only one in the package. :func:`sample_l1_ball` draws uniformly inside (or on) a ball.
 
 What this module does not do: it does not normalise observations (budgets are in the env's raw
 units, so they mean different things for position and velocity features), it does not touch
@@ -54,8 +54,9 @@ def project_l1_ball(x: torch.Tensor, radius: float | torch.Tensor) -> torch.Tens
 
     Batched: ``x`` has shape ``(*batch, d)``; ``radius`` is a float or a tensor broadcastable
     to ``batch``. Points already inside are returned unchanged; ``radius == 0`` gives zeros.
-    Sort-based algorithm of Duchi et al. (2008): ``w_i = sign(x_i) max(|x_i| - theta, 0)``
-    with ``theta`` from the sorted magnitudes, ``O(d log d)`` per row.
+    The one L1 projection of the package (the attacks' final projections, the black-box's
+    local candidates): ``w_i = sign(x_i) max(|x_i| - theta, 0)`` with ``theta`` found by
+    Michelot's (1986) fixed point (:func:`_project_outside`).
     """
     if x.shape[-1] == 0:
         return x.clone()
@@ -63,38 +64,46 @@ def project_l1_ball(x: torch.Tensor, radius: float | torch.Tensor) -> torch.Tens
     if not torch.isfinite(radius).all() or (radius < 0).any():
         raise ValueError(f"radius must be finite and >= 0, got {radius}")
     radius = radius.expand(x.shape[:-1])
-    inside = x.abs().sum(-1) <= radius
-    if bool(inside.all()):
+    outside = x.abs().sum(-1) > radius
+    if not bool(outside.any()):
         return x.clone()
     out = x.clone()
-    out[~inside] = _project_outside(x[~inside], radius[~inside])
+    out[outside] = _project_outside(x[outside], radius[outside])
     return out
 
 
 def _project_outside(x: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
-    """Duchi et al. (2008), Fig. 1, for rows ``(M, d)`` with ``||x||_1 > radius``."""
-    # In float64, then scaled back inside: theta = (cumsum - r) / rho cancels r against the
-    # large magnitudes, so in float32 a far-away x (|x| ~ 100, r = 0.002) came out 0.7 %
-    # outside the ball. The final rescale makes ||w||_1 <= r up to one rounding of the cast.
+    """The projection of rows ``(M, d)`` with ``||x||_1 > radius``, by Michelot's fixed point.
+
+    ``theta`` is the mean excess over ``r`` of the entries above the current ``theta``; the
+    active set only shrinks, so it stops after at most ``d`` passes (2-4 on the attacks'
+    dimensions) at the exact threshold. It needs no sort, which made it faster than Duchi et
+    al.'s (2008) sort on these small dimensions.
+
+    In float64, then scaled back inside: ``theta = (sum - r) / k`` cancels ``r`` against the
+    large magnitudes, so in float32 a far-away ``x`` (``|x| ~ 100``, ``r = 0.002``) came out
+    0.7 % outside the ball. The final rescale makes ``||w||_1 <= r`` up to one rounding of the
+    cast back.
+    """
     dtype = x.dtype
     x = x.to(torch.float64)
-    radius = radius.to(torch.float64)
-    d = x.shape[-1]
-    abs_x = x.abs()
-    mu = abs_x.sort(dim=-1, descending=True).values
-    cssv = mu.cumsum(-1) - radius.unsqueeze(-1)
-    ind = torch.arange(1, d + 1, device=x.device, dtype=x.dtype)
-    cond = mu - cssv / ind > 0
-    # rho = the largest j with cond true (>= 1 whenever radius > 0 and x is outside).
-    rho = torch.where(cond, ind, torch.zeros_like(ind)).amax(-1).clamp_min(1)
-    theta = cssv.gather(-1, rho.long().unsqueeze(-1) - 1) / rho.unsqueeze(-1)
-    w = torch.sign(x) * (abs_x - theta).clamp_min(0)
-    norm = w.abs().sum(-1, keepdim=True)
-    w = w * torch.where(norm > radius.unsqueeze(-1),
-                        radius.unsqueeze(-1) / norm.clamp_min(torch.finfo(torch.float64).tiny),
+    r = radius.to(torch.float64).unsqueeze(-1)
+    a = x.abs()
+    theta = (a.sum(-1, keepdim=True) - r) / a.shape[-1]
+    active = a > theta
+    for _ in range(a.shape[-1]):
+        theta = (torch.where(active, a, 0).sum(-1, keepdim=True) - r) / \
+            active.sum(-1, keepdim=True).clamp_min(1)
+        now = a > theta
+        if torch.equal(now, active):
+            break
+        active = now
+    w = (a - theta).clamp_min_(0)
+    norm = w.sum(-1, keepdim=True)
+    w = w * torch.where(norm > r, r / norm.clamp_min(torch.finfo(torch.float64).tiny),
                         torch.ones_like(norm))
-    w = torch.where((radius == 0).unsqueeze(-1), torch.zeros_like(x), w)
-    return w.to(dtype)
+    w = torch.where(r == 0, torch.zeros_like(w), w)
+    return w.copysign_(x).to(dtype)
 
 
 def sample_l1_ball(shape: Sequence[int], d: int, radius: float | torch.Tensor, *,
