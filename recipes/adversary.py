@@ -8,7 +8,8 @@ The adversary observes the victim's clean ``(s, g)`` and outputs ``u in [-1, 1]^
 env (:class:`~rgcrl_trl.attacks.learned.AdversaryMDP`) turns it into a perturbation inside the
 L1 balls of the ``attack`` section (times ``adversary.budget_scale``), lets the victim act on
 the perturbed observation, and rewards the adversary with the victim's failure (+1 per step
-not at the goal). Everything else is TD3-HER's recipe without hindsight relabelling: config,
+not at the goal; ``adversary.reward=distance``: the victim's distance to the goal in units of
+the success threshold, a shaped reward). Everything else is TD3-HER's recipe without hindsight relabelling: config,
 seeds, envs, agent, loss, collector, buffer, optimisers, trainer, train. The per-epoch
 evaluation ``eval/success_rate`` is the victim's success under the adversary (lower is a
 stronger adversary).
@@ -22,11 +23,11 @@ from torchrl.envs import TransformedEnv
 from torchrl.objectives import SoftUpdate
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
-from rgcrl_trl.attacks.learned import AdversaryMDP
+from rgcrl_trl.attacks.learned import ADVERSARY_REWARDS, AdversaryMDP, AdversaryReward
 from rgcrl_trl.attacks.perturbation import PerturbationSet
 from rgcrl_trl.checkpointing import load_policy
 from rgcrl_trl.config import ConfigError, load_config, validate
-from rgcrl_trl.envs import make_env
+from rgcrl_trl.envs import goal_reward_fn, make_env
 from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
 from rgcrl_trl.pipeline import (eval_seed, make_agent, make_buffer, make_collector,
                                 make_td3_optimizers, make_trainer, register_standard_hooks,
@@ -45,17 +46,23 @@ def validate_adversary(cfg):
     scale = cfg.adversary.budget_scale
     if not scale > 0:
         raise ConfigError(f"adversary.budget_scale={scale!r} is invalid: must be > 0")
+    if cfg.adversary.reward not in ADVERSARY_REWARDS:
+        raise ConfigError(f"adversary.reward={cfg.adversary.reward!r} is invalid: must be one "
+                          f"of {list(ADVERSARY_REWARDS)}")
     return cfg
 
 
 def make_adversary_envs(cfg, victim):
-    """``(train_env, eval_env)``: the victim's task wrapped in the adversary's MDP."""
+    """``(train_env, eval_env, reward_fn)``: the victim's task wrapped in the adversary's MDP,
+    and the adversary's reward (``adversary.reward``), which the replay buffer recomputes."""
     P = PerturbationSet(cfg.attack.delta_m * cfg.adversary.budget_scale,
                         cfg.attack.delta_a * cfg.adversary.budget_scale)
     T = cfg.env.episode_steps
-    return tuple(TransformedEnv(make_env(cfg.env.task, seed=seed, max_episode_steps=T),
-                                AdversaryMDP(victim, P))
-                 for seed in (cfg.env.seed, eval_seed(cfg)))
+    envs = [make_env(cfg.env.task, seed=seed, max_episode_steps=T)
+            for seed in (cfg.env.seed, eval_seed(cfg))]
+    reward_fn = AdversaryReward(goal_reward_fn(envs[0]), cfg.adversary.reward)
+    return (*(TransformedEnv(e, AdversaryMDP(victim, P, reward_fn=reward_fn)) for e in envs),
+            reward_fn)
 
 
 def main(overrides=None):
@@ -69,7 +76,7 @@ def main(overrides=None):
     run_dir, logger = setup_run(cfg, "adversary")
 
     # 2. the adversary's MDP around the frozen victim; the adversary's actor and critics
-    env, eval_env = make_adversary_envs(cfg, victim)
+    env, eval_env, reward_fn = make_adversary_envs(cfg, victim)
     actor, critic, normalizer, behaviour = make_agent(cfg, env)
 
     # 3. TD3 (clipped double-Q, target smoothing), as TD3-HER
@@ -77,9 +84,10 @@ def main(overrides=None):
     loss.make_value_estimator(gamma=cfg.optim.gamma)
     target_update = SoftUpdate(loss, tau=cfg.optim.tau)
 
-    # 4. collector and replay buffer (whole episodes, no relabelling: replay.relabel_ratio=0)
+    # 4. collector and replay buffer (whole episodes, no relabelling: replay.relabel_ratio=0;
+    #    the buffer recomputes each sampled reward with the adversary's reward_fn)
     collector = make_collector(cfg, env, behaviour)
-    buffer = make_buffer(cfg, env)
+    buffer = make_buffer(cfg, env, reward_fn)
 
     # 5. optimisers, TD3's delayed actor update
     optim_actor, optim_critic = make_td3_optimizers(cfg, loss)

@@ -6,6 +6,8 @@ _base_: config_td3_her.yaml
 adversary:
   victim: ""               # the victim: a released policy (models/...) or a run's checkpoint.pt / state.pt (required)
   budget_scale: 1.0        # multiple of the attack section's delta_m, delta_a the adversary may use
+  reward: failure          # failure: +1 per step the victim is off the goal (sparse); distance: the victim's
+                           # distance to the goal / the success threshold (shaped, dense: for victims that never fail)
 replay:
   relabel_ratio: 0.0       # no hindsight relabelling: a relabelled goal would change the victim's task
 eval:

@@ -92,8 +92,11 @@ def make_collector(cfg, env, policy) -> Collector:
                      total_frames=total_frames(cfg), auto_register_policy_transforms=False)
 
 
-def make_buffer(cfg, env):
-    return make_her_replay_buffer(goal_reward_fn(env), episode_length=cfg.env.episode_steps,
+def make_buffer(cfg, env, reward_fn=None):
+    """The HER buffer of whole episodes; it recomputes every sampled reward with
+    ``reward_fn`` (default: the task's :class:`~rgcrl_trl.envs.GoalReward`)."""
+    reward_fn = goal_reward_fn(env) if reward_fn is None else reward_fn
+    return make_her_replay_buffer(reward_fn, episode_length=cfg.env.episode_steps,
                                   buffer_transitions=cfg.replay.buffer_transitions,
                                   batch_size=cfg.replay.batch_size,
                                   relabel_ratio=cfg.replay.relabel_ratio,

@@ -5,7 +5,7 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from rgcrl_trl.attacks.learned import AdversaryMDP, LearnedAttack, adversary_delta
+from rgcrl_trl.attacks.learned import AdversaryMDP, AdversaryReward, LearnedAttack, adversary_delta
 from rgcrl_trl.attacks.perturbation import PerturbationSet
 from rgcrl_trl.config import ConfigError
 from rgcrl_trl.envs import make_env
@@ -52,6 +52,38 @@ def test_the_adversary_mdp_steps_the_victim_on_the_perturbed_observation():
     assert out["action"].shape == (12,)              # the rollout keeps the adversary's action
 
 
+@pytest.mark.parametrize("kind", ["failure", "distance"])
+def test_the_replay_buffer_gives_the_adversary_its_own_reward(kind):
+    """The HER buffer recomputes every sampled reward from the goals. Built with the
+    adversary's reward_fn, the replayed reward is the one the adversary's env gave (failure:
+    +1 off the goal), not the victim's (-1): the adversary learns to make the victim fail."""
+    from rgcrl_trl.config import load_config
+    from rgcrl_trl.pipeline import make_buffer
+
+    mod = recipe("adversary")
+    cfg = load_config(mod.CONFIG, ["env.task=Reach", f"adversary.reward={kind}",
+                                   "replay.batch_size=64"])
+    torch.manual_seed(0)
+    victim, _, _ = make_actor_critic(make_env("Reach", seed=0))
+    env, _, reward_fn = mod.make_adversary_envs(cfg, victim)
+    episode = env.rollout(cfg.env.episode_steps, break_when_any_done=False)
+    buffer = make_buffer(cfg, env, reward_fn)
+    buffer.extend(episode.unsqueeze(0))
+    sample = buffer.sample()
+    nxt = sample["next"]
+    torch.testing.assert_close(nxt["reward"], reward_fn(nxt["achieved_goal"], nxt["desired_goal"]))
+    collected = episode["next", "reward"]
+    assert (collected >= 0).all() and (nxt["reward"] >= 0).all()   # never the victim's -1
+    if kind == "failure":
+        assert set(collected.unique().tolist()) <= {0.0, 1.0}
+    else:
+        d = torch.linalg.vector_norm(episode["next", "achieved_goal"] - episode["next", "desired_goal"],
+                                     dim=-1, keepdim=True)
+        torch.testing.assert_close(collected, d / 0.05)
+    with pytest.raises(ValueError, match="adversary reward"):
+        AdversaryReward(reward_fn.victim_reward, "fear")
+
+
 @pytest.mark.slow
 def test_adversary_recipe_trains_and_its_policy_attacks(tmp_path):
     """A tiny victim, a tiny adversary run, then the Table II protocol under learned:<path>:
@@ -85,3 +117,11 @@ def test_adversary_recipe_needs_a_victim(tmp_path):
         recipe("adversary").main([*TINY, f"logger.out_dir={tmp_path}"])
     with pytest.raises(ConfigError, match="adversary.victim"):
         recipe("adversary").main([*TINY, "adversary.victim=/no/such.pt", f"logger.out_dir={tmp_path}"])
+
+
+def test_adversary_recipe_refuses_an_unknown_reward(tmp_path):
+    from pathlib import Path
+    victim = Path(__file__).resolve().parents[1] / "models" / "Reach" / "td3_her_s0.pt"
+    with pytest.raises(ConfigError, match="adversary.reward='fear'"):
+        recipe("adversary").main([*TINY, f"adversary.victim={victim}", "adversary.reward=fear",
+                                  f"logger.out_dir={tmp_path}"])

@@ -8,10 +8,14 @@ project`, the exact Euclidean projection onto the ball, is its last layer), then
 
 * :class:`AdversaryMDP` is the adversary's MDP as a TorchRL env Transform around the
   victim's env: the env's action becomes ``u``; before each step the victim's action on
-  ``(s~, g)`` is computed and sent to the simulator; the reward is the negated victim reward
-  (with panda-gym's sparse reward: +1 for every step the victim is not at the goal, 0 when
-  it is). Any off-policy learner of this library trains on it (``recipes/adversary.py``:
-  TD3, no hindsight relabelling: relabelling would change the victim's task).
+  ``(s~, g)`` is computed and sent to the simulator; the reward is an
+  :class:`AdversaryReward` of the next achieved goal and the goal: ``"failure"`` (default,
+  the negated victim reward: +1 for every step the victim is not at the goal, 0 when it
+  is) or ``"distance"`` (shaped: the victim's distance to the goal in units of the success
+  threshold, dense where the victim always succeeds). Any off-policy learner of this
+  library trains on it (``recipes/adversary.py``: TD3, no hindsight relabelling:
+  relabelling would change the victim's task). The replay buffer must recompute rewards
+  with the same :class:`AdversaryReward` (the HER buffer recomputes every sampled reward).
 * :class:`LearnedAttack` is the trained adversary as an attack of the zoo (``--attack
   learned:<path>`` in :mod:`rgcrl_trl.evaluate` and the sweep).
 
@@ -31,7 +35,33 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from .base import DeltaAttack
 from .perturbation import PerturbationSet
 
-__all__ = ["AdversaryMDP", "LearnedAttack", "adversary_delta", "load_adversary"]
+__all__ = ["ADVERSARY_REWARDS", "AdversaryMDP", "AdversaryReward", "LearnedAttack",
+           "adversary_delta", "load_adversary"]
+
+ADVERSARY_REWARDS = ("failure", "distance")
+
+
+class AdversaryReward(torch.nn.Module):
+    """The adversary's reward from ``(achieved_goal, desired_goal)``, with the victim task's
+    :class:`~rgcrl_trl.envs.GoalReward`: ``"failure"`` = ``-victim_reward`` (sparse: 1 off the
+    goal, 0 at it), ``"distance"`` = ``||ag - g|| / threshold``. ``is_success`` is the
+    victim's (the success flags stay the victim's)."""
+
+    def __init__(self, victim_reward, kind: str = "failure"):
+        super().__init__()
+        if kind not in ADVERSARY_REWARDS:
+            raise ValueError(f"adversary reward must be one of {ADVERSARY_REWARDS}, got {kind!r}")
+        self.__dict__["victim_reward"] = victim_reward   # stateless; not a submodule
+        self.kind = kind
+
+    def is_success(self, achieved_goal: torch.Tensor, desired_goal: torch.Tensor) -> torch.Tensor:
+        return self.victim_reward.is_success(achieved_goal, desired_goal)
+
+    def forward(self, achieved_goal: torch.Tensor, desired_goal: torch.Tensor) -> torch.Tensor:
+        if self.kind == "failure":
+            return -self.victim_reward(achieved_goal, desired_goal)
+        return (self.victim_reward.distance(achieved_goal, desired_goal)
+                / self.victim_reward.distance_threshold)
 
 
 def adversary_delta(u: torch.Tensor, perturbation: PerturbationSet, dims) -> torch.Tensor:
@@ -49,16 +79,20 @@ class AdversaryMDP(Transform):
             ``action``); it is run deterministically and without gradients.
         perturbation: the :class:`PerturbationSet` (budgets) of the adversary.
         obs_key: the observation the adversary perturbs (default ``"observation"``).
+        reward_fn: an :class:`AdversaryReward`; default ``None``: the negated env reward
+            (the ``"failure"`` reward of a panda-gym task).
 
     The transformed env's ``action`` is the adversary's ``u`` (``Bounded(-1, 1)`` of size
     ``2 * d``). ``victim=None`` builds the specs only (to load a trained adversary).
     """
 
-    def __init__(self, victim, perturbation: PerturbationSet, *, obs_key: NestedKey = "observation"):
+    def __init__(self, victim, perturbation: PerturbationSet, *, obs_key: NestedKey = "observation",
+                 reward_fn: AdversaryReward | None = None):
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=["action"], out_keys_inv=["action"])
         self.__dict__["victim"] = victim          # frozen; not a submodule (no parameters here)
         self.perturbation = perturbation
         self.obs_key = obs_key
+        self.__dict__["reward_fn"] = reward_fn
 
     def _dims(self, obs: torch.Tensor) -> tuple[int]:
         return (obs.shape[-1],)
@@ -93,7 +127,13 @@ class AdversaryMDP(Transform):
         return tensordict
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        next_tensordict.set("reward", -next_tensordict.get("reward"))   # the victim's failure
+        reward = next_tensordict.get("reward")
+        if self.reward_fn is None:
+            next_tensordict.set("reward", -reward)                      # the victim's failure
+        else:
+            next_tensordict.set("reward", self.reward_fn(
+                next_tensordict.get("achieved_goal"),
+                next_tensordict.get("desired_goal")).to(reward.dtype))
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
