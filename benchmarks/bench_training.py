@@ -14,8 +14,7 @@ Sections (each prints one markdown table; ``--only`` picks some):
 ``her``      HER sample time per batch of 256 at fills of 1e4, 1e5, 1e6 transitions, the
              whole-episode Transform path beside the two-step gather;
 ``attacks``  white-box, black-box and mixed attack time per batch of 256 states;
-``loops``    TD3-HER, RGCRL (the recipes as wired; RGCRL also with the opt-in
-             ``rgcac.attacked_fraction=0.5``) and SB3 TD3 + ``HerReplayBuffer`` at equal
+``loops``    TD3-HER, RGCRL (the recipes as wired) and SB3 TD3 + ``HerReplayBuffer`` at equal
              settings, env steps/s of the training loop, CPU-seconds per env step, and the
              projected time of the paper's full PickAndPlace run (2e6 env steps, L = 50);
 ``memory``   peak resident memory of a process holding a full 1e6-transition PickAndPlace
@@ -372,7 +371,7 @@ def attack_times(task: str, repeats: int, update_ms: float | None) -> list[dict]
 
 
 # --------------------------------------------------------------------------- loops
-def recipe_loop(name: str, task: str, episodes: int, tmp: str, overrides=()) -> dict:
+def recipe_loop(name: str, task: str, episodes: int, tmp: str) -> dict:
     """Steady-state rate of a recipe: wall and CPU time from the end of its first episode to
     the end of its last one (setup, first episode and evaluation excluded), read at
     ``EpochEvaluation``'s per-episode call."""
@@ -382,8 +381,7 @@ def recipe_loop(name: str, task: str, episodes: int, tmp: str, overrides=()) -> 
     args = [f"env.task={task}", "collector.epochs=1", f"collector.episodes_per_epoch={episodes}",
             "eval.episodes=1", "eval.final_episodes=1", "eval.attacked=false",
             "logger.backend=none", "logger.progress_bar=false", f"logger.out_dir={tmp}",
-            f"logger.exp_name={name}_{task}_{len(overrides)}", f"threads={torch.get_num_threads()}",
-            *overrides]
+            f"logger.exp_name={name}_{task}", f"threads={torch.get_num_threads()}"]
     marks, call = [], EpochEvaluation.__call__
 
     def marked(self, batch):
@@ -427,14 +425,9 @@ def sb3_loop(task: str, episodes: int, warmup_episodes: int = 2) -> dict:
     return {"steps_per_s": steps / wall, "cpu_s_per_step": cpu / steps, "wall_s": wall}
 
 
-HALF = "rgcac.attacked_fraction=0.5"   # the opt-in lever: the attack on half of each actor batch
-
-
 def loops(task: str, episodes: int) -> list[dict]:
     runs = [("TD3-HER (recipe)", lambda tmp: recipe_loop("td3_her", task, episodes, tmp)),
-            ("RGCRL (recipe)", lambda tmp: recipe_loop("rgcrl", task, episodes, tmp)),
-            (f"RGCRL, {HALF} (opt-in)",
-             lambda tmp: recipe_loop("rgcrl", task, episodes, tmp, overrides=[HALF]))]
+            ("RGCRL (recipe)", lambda tmp: recipe_loop("rgcrl", task, episodes, tmp))]
     try:
         import stable_baselines3  # noqa: F401
         runs.insert(0, ("SB3 TD3 + HerReplayBuffer", lambda tmp: sb3_loop(task, episodes)))

@@ -14,6 +14,3 @@ rgcac:
   lambda_max: 1.0e+4
   train_attack: mixed      # the loss-side attack RGCRL trains against, any attack of the zoo built from the
                            # `attack` section (paper: mixed, Eq. 3; e.g. random = uniform noise of the same budget, an ablation)
-  attacked_fraction: 1.0   # share of each actor batch the loss-side attack perturbs; f (Eq. 25-26) is averaged
-                           # over those rows (paper: 1.0, all). Below 1: that fraction of the attack's cost, an
-                           # opt-in speed lever (docs/BENCHMARKS.md); the Table II runs use 1.0

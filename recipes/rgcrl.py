@@ -58,8 +58,7 @@ def main(overrides=None):
     optim_actor, optim_critic = make_td3_optimizers(cfg, loss)
     optim_lambda = torch.optim.Adam([loss.log_lambda], lr=cfg.rgcac.lr_lambda, fused=True)
     stepper = RGCACOptimizationStepper(optim_actor, optim_critic, optim_lambda, attack=attack,
-                                       policy_update_delay=cfg.optim.policy_delay,
-                                       attacked_fraction=cfg.rgcac.attacked_fraction)
+                                       policy_update_delay=cfg.optim.policy_delay)
 
     # 7. trainer and hooks (sample + HER relabel before each step, target update after it)
     trainer = make_trainer(cfg, collector, loss, stepper, logger)

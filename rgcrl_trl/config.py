@@ -140,8 +140,6 @@ def validate_rgcrl(cfg: DictConfig) -> DictConfig:
     _check(cfg.rgcac.train_attack in ATTACKS and cfg.rgcac.train_attack != "critic",
            "rgcac.train_attack", cfg.rgcac.train_attack,
            f"must be an attack of the zoo that needs no critic: {sorted(set(ATTACKS) - {'critic'})}")
-    _check(0 < cfg.rgcac.attacked_fraction <= 1, "rgcac.attacked_fraction",
-           cfg.rgcac.attacked_fraction, "must be in (0, 1]")
     _check(0 < cfg.rgcac.lambda_min <= cfg.rgcac.lambda_init <= cfg.rgcac.lambda_max,
            "rgcac.lambda_init", cfg.rgcac.lambda_init,
            "need 0 < rgcac.lambda_min <= rgcac.lambda_init <= rgcac.lambda_max")

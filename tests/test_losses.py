@@ -145,50 +145,6 @@ def test_rgcac_stepper_attacks_only_the_batches_of_actor_steps(env):
                                          "optimizer_critic", "optimizer_lambda"}
 
 
-def test_attacked_rows_average_f_over_those_rows_only(env):
-    """With rows marked attacked, Eq. 25's f term is the mean over them and the Q term over
-    the batch; marking every row gives the unmarked loss."""
-    loss, _, _ = build(env, "rgcac")
-    td = batch(env, 3)
-    k = 5
-    marked = td.clone().set("attacked", torch.arange(td.shape[0]) < k)
-    loss_marked, meta = loss.actor_loss(marked)
-    assert meta["f"].shape == (k,)
-    _, f_first = loss.policy_divergence(td[:k])           # unmarked, on the first k rows
-    torch.testing.assert_close(meta["f"], f_first.detach())
-    _, meta_all = loss.actor_loss(td)
-    q_term = -meta_all["state_action_value_actor"].mean(0).mean()
-    torch.testing.assert_close(loss_marked, q_term + loss.lambda_ * f_first.mean())
-    every = td.clone().set("attacked", torch.ones(td.shape[0], dtype=torch.bool))
-    torch.testing.assert_close(loss.actor_loss(every)[0], loss.actor_loss(td)[0])
-
-
-def test_attacked_fraction_attacks_the_first_rows_and_marks_them(env):
-    loss, _, _ = build(env, "rgcac")
-    sizes = []
-
-    def attack(td):
-        sizes.append(td.shape[0])
-        return td.set("observation_perturbed", td["observation"] + 0.1)
-
-    oa = torch.optim.Adam(trainable(loss.actor_network_params), lr=1e-3)
-    oc = torch.optim.Adam(trainable(loss.qvalue_network_params), lr=1e-3)
-    ol = torch.optim.Adam([loss.log_lambda], lr=1e-2)
-    stepper = RGCACOptimizationStepper(oa, oc, ol, attack=attack, policy_update_delay=1,
-                                       attacked_fraction=0.3)
-    td = batch(env, 4).exclude("observation_perturbed")
-    n, k = td.shape[0], -(-3 * td.shape[0] // 10)            # ceil(0.3 n)
-    out = stepper.step(StubTrainer(loss), td)
-    assert sizes == [k]
-    assert td["attacked"].sum() == k and td["attacked"][:k].all()
-    torch.testing.assert_close(td["observation_perturbed"][:k], td["observation"][:k] + 0.1)
-    assert torch.equal(td["observation_perturbed"][k:], td["observation"][k:])
-    assert out["f_mean"] > 0
-    for bad in (0, 1.5, -0.2):
-        with pytest.raises(ValueError, match="attacked_fraction"):
-            RGCACOptimizationStepper(oa, oc, ol, attacked_fraction=bad)
-
-
 def test_a_checkpoint_of_b556c9a_loads_and_acts_the_same():
     """A recipe checkpoint written at b556c9a (tests/data, trimmed to the policy and loss):
     load_policy gives the same actions, and its loss state loads strictly into RGCACLoss."""

@@ -224,8 +224,6 @@ def test_bad_input_fails_before_work(override, field):
     (["rgcac.lr_lambda=-0.001"], "rgcac.lr_lambda"),
     (["rgcac.train_attack=critic"], "rgcac.train_attack"),
     (["rgcac.train_attack=nonsense"], "rgcac.train_attack"),
-    (["rgcac.attacked_fraction=0"], "rgcac.attacked_fraction"),
-    (["rgcac.attacked_fraction=1.5"], "rgcac.attacked_fraction"),
 ])
 def test_bad_rgcrl_input_fails_before_work(override, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
@@ -376,8 +374,4 @@ def test_a_config_saved_before_a_field_was_added_resumes_at_its_old_behaviour():
     assert config_differences(saved, {"rgcac": {"beta": 0.015, "train_attack": "mixed"}}) == []
     assert config_differences(saved, {"rgcac": {"beta": 0.015, "train_attack": "random"}}) == \
         ["rgcac.train_attack: None -> 'random'"]
-    now = {"beta": 0.015, "train_attack": "mixed", "attacked_fraction": 1.0}
-    assert config_differences(saved, {"rgcac": now}) == []
-    assert config_differences(saved, {"rgcac": {**now, "attacked_fraction": 0.5}}) == \
-        ["rgcac.attacked_fraction: None -> 0.5"]
 

@@ -70,14 +70,10 @@ class RGCACLoss(GoalConditionedTD3Loss):
             observation (NestedKey): the clean observation read by the actor. "observation".
             perturbed_observation (NestedKey): the attacked observation s~ written by the
                 loss-side attack. "observation_perturbed".
-            attacked (NestedKey): optional bool per row, the rows whose s~ the attack wrote
-                (``RGCACOptimizationStepper(attacked_fraction < 1)``); f and its two terms
-                (Eq. 25-26) are averaged over them only. Absent: every row. "attacked".
         """
 
         observation: NestedKey = "observation"
         perturbed_observation: NestedKey = "observation_perturbed"
-        attacked: NestedKey = "attacked"
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_actor", "loss_qvalue", "loss_lambda", "lambda", "f_mean",
@@ -122,22 +118,11 @@ class RGCACLoss(GoalConditionedTD3Loss):
                 f"loss-side attack on the batch first (or set_keys(perturbed_observation=...))")
         return perturbed
 
-    def _divergence(self, obs, obs_perturbed, goal, rows=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(pi(s||g), f)``; with ``rows`` (indices of the attacked rows), f of those rows."""
-        if rows is None:   # the clean and the perturbed observation as one batch of 2B
-            both = self.policy(torch.cat([obs, obs_perturbed]), torch.cat([goal, goal]))
-            action, action_perturbed = both.chunk(2)
-            return action, action_divergence(action, action_perturbed)            # Eq. 4
-        both = self.policy(torch.cat([obs, obs_perturbed[rows]]), torch.cat([goal, goal[rows]]))
-        action, action_perturbed = both[:obs.shape[0]], both[obs.shape[0]:]
-        return action, action_divergence(action[rows], action_perturbed)          # Eq. 4
-
-    def _attacked_rows(self, tensordict: TensorDictBase) -> torch.Tensor | None:
-        """Indices of the rows marked attacked (``tensor_keys.attacked``), None for all."""
-        attacked = tensordict.get(self.tensor_keys.attacked, None)
-        if attacked is None:
-            return None
-        return attacked.reshape(-1).nonzero().squeeze(-1)
+    def _divergence(self, obs, obs_perturbed, goal) -> tuple[torch.Tensor, torch.Tensor]:
+        # the clean and the perturbed observation go through the actor as one batch of 2B
+        both = self.policy(torch.cat([obs, obs_perturbed]), torch.cat([goal, goal]))
+        action, action_perturbed = both.chunk(2)
+        return action, action_divergence(action, action_perturbed)                # Eq. 4
 
     def _inputs(self, tensordict: TensorDictBase):
         """Normalised ``(s, s~, g)`` of the batch."""
@@ -146,23 +131,17 @@ class RGCACLoss(GoalConditionedTD3Loss):
         return obs, obs_perturbed, goal
 
     def policy_divergence(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(pi(s||g), f)`` with ``f = ||pi(s||g) - pi(s~||g)||_2`` per attacked sample (Eq. 4)."""
-        return self._divergence(*self._inputs(tensordict), self._attacked_rows(tensordict))
+        """``(pi(s||g), f)`` with ``f = ||pi(s||g) - pi(s~||g)||_2`` per sample (Eq. 4)."""
+        return self._divergence(*self._inputs(tensordict))
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """``-J_a`` (Eq. 25): ``-Q~(s, pi(s||g), g) + lambda * f`` reduced over the batch,
-        with ``Q~`` the mean of the twin critics (Eq. 24), detached. With attacked rows
-        marked, the Q term is reduced over the batch and the f term over those rows."""
+        with ``Q~`` the mean of the twin critics (Eq. 24), detached."""
         obs, obs_perturbed, goal = self._inputs(tensordict)
-        rows = self._attacked_rows(tensordict)
-        action, f = self._divergence(obs, obs_perturbed, goal, rows)            # Eq. 4
+        action, f = self._divergence(obs, obs_perturbed, goal)                  # Eq. 4
         q = self.q_values(obs, goal, action, detach=True)                       # [Z, B]
         q_avg = q.mean(0)                                                       # Eq. 24
-        if rows is None:
-            loss_actor = self._reduce(-q_avg + self.lambda_ * f, tensordict)   # -J_a, Eq. 25
-        else:                                                                   # -J_a, Eq. 25
-            loss_actor = self._reduce(-q_avg, tensordict) + \
-                self.lambda_ * self._reduce(f, tensordict[rows])
+        loss_actor = self._reduce(-q_avg + self.lambda_ * f, tensordict)       # -J_a, Eq. 25
         return loss_actor, {"f": f.detach(), "state_action_value_actor": q.detach()}
 
     def lambda_loss_from_f(self, f: torch.Tensor) -> tuple[torch.Tensor, dict]:
@@ -209,26 +188,15 @@ class RGCACOptimizationStepper(TD3OptimizationStepper):
     The target update (Eq. 18) is the trainer's ``post_optim`` hook (``SoftUpdate``).
     Gradient clipping (the trainer's ``clip_norm``) and priority updates are TorchRL's
     ``TD3OptimizationStepper``'s. Its ``state_dict`` adds the dual optimiser's state.
-
-    ``attacked_fraction`` (default 1.0, the paper: every row): with a value below 1 the
-    attack perturbs only the first ``ceil(fraction * B)`` rows of the (randomly sampled)
-    batch, the others keep ``s~ = s``, and the rows are marked under the loss's
-    ``tensor_keys.attacked`` so that f and its terms are averaged over the attacked rows: an
-    estimate of the same E[f] from fewer states, at that fraction of the attack's cost (an
-    opt-in speed lever; the Table II runs use 1.0).
     """
 
     def __init__(self, optimizer_actor, optimizer_critic, optimizer_lambda, *, attack=None,
-                 policy_update_delay: int = 2, zero_grad_set_to_none: bool = True,
-                 attacked_fraction: float = 1.0):
+                 policy_update_delay: int = 2, zero_grad_set_to_none: bool = True):
         super().__init__(optimizer_actor, optimizer_critic,
                          policy_update_delay=policy_update_delay,
                          zero_grad_set_to_none=zero_grad_set_to_none)
-        if not (isinstance(attacked_fraction, (int, float)) and 0 < attacked_fraction <= 1):
-            raise ValueError(f"attacked_fraction must be in (0, 1], got {attacked_fraction!r}")
         self.optimizer_lambda = optimizer_lambda
         self.attack = attack
-        self.attacked_fraction = float(attacked_fraction)
         self._last_actor_metrics: dict = {}  # reported on critic-only steps (stable keys)
 
     def state_dict(self) -> dict:
@@ -237,21 +205,6 @@ class RGCACOptimizationStepper(TD3OptimizationStepper):
     def load_state_dict(self, state_dict: dict) -> None:
         super().load_state_dict(state_dict)
         self.optimizer_lambda.load_state_dict(state_dict["optimizer_lambda"])
-
-    def _attack(self, loss, batch: TensorDictBase) -> TensorDictBase:
-        """The loss-side attack on every row, or on the first ``attacked_fraction`` of them."""
-        if self.attacked_fraction == 1.0:
-            return self.attack(batch)
-        keys = loss.tensor_keys
-        n = batch.shape[0]
-        k = math.ceil(self.attacked_fraction * n)
-        perturbed = batch.get(keys.observation).clone()
-        perturbed[:k] = self.attack(batch[:k].copy()).get(keys.perturbed_observation)
-        attacked = torch.zeros(n, dtype=torch.bool, device=perturbed.device)
-        attacked[:k] = True
-        batch.set(keys.perturbed_observation, perturbed)
-        batch.set(keys.attacked, attacked)
-        return batch
 
     def _descend(self, trainer, loss: torch.Tensor, optimizer, clip: bool = True) -> None:
         loss.backward()
@@ -265,7 +218,7 @@ class RGCACOptimizationStepper(TD3OptimizationStepper):
         self._update_counter += 1
         update_actor = self._update_counter % self.policy_update_delay == 0
         if update_actor and self.attack is not None:
-            sub_batch = self._attack(loss, sub_batch)                   # Eq. 3, 11: s~
+            sub_batch = self.attack(sub_batch)                          # Eq. 3, 11: s~
         q_loss, q_meta = trainer.compute_loss(sub_batch, method="value_loss")   # Eq. 14
         self._descend(trainer, q_loss, self.optimizer_critic)
         if update_actor:
