@@ -1,5 +1,5 @@
 """The package's layout holds: no import cycle among its modules (imports inside functions
-included), and no library module over 450 lines."""
+included), no library module over 450 lines, and the README's layout names every module."""
 import ast
 from pathlib import Path
 
@@ -78,3 +78,11 @@ def test_no_module_over_450_lines():
     long = {str(f.relative_to(PACKAGE)): n for f in PACKAGE.rglob("*.py")
             if (n := len(f.read_text().splitlines())) > MAX_LINES}
     assert long == {}
+
+
+def test_the_readme_layout_names_every_module():
+    readme = (PACKAGE.parent / "README.md").read_text()
+    layout = readme.split("## Layout", 1)[1].split("```")[1]
+    missing = [str(f.relative_to(PACKAGE)) for f in sorted(PACKAGE.rglob("*.py"))
+               if not f.name.startswith("__") and f.name not in layout]
+    assert not missing, f"README.md's layout does not name {missing}"
