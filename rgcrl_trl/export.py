@@ -46,7 +46,8 @@ def code_commit(path: str | Path | None = None) -> str | None:
 
 
 def _method(config: dict) -> str:
-    for section, name in (("rgcac", "rgcrl"), ("sac", "sac_her"), ("rddpg", "rddpg_her")):
+    for section, name in (("adversary", "adversary"), ("rgcac", "rgcrl"), ("sac", "sac_her"),
+                          ("rddpg", "rddpg_her")):
         if section in config:
             return name
     return "td3_her"

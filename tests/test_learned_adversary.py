@@ -110,6 +110,11 @@ def test_adversary_recipe_trains_and_its_policy_attacks(tmp_path):
     assert bool(attack.perturbation.is_feasible(attack.last_delta, (6,)).all())
     with pytest.raises(ValueError, match="not a learned adversary"):
         load_adversary(victim)
+    from rgcrl_trl.export import export_policy     # released like a policy, labelled adversary
+    meta = export_policy(adv, tmp_path / "td3_her_s0.pt", commit="abc1234")
+    assert meta["method"] == "adversary"
+    released, _ = load_adversary(tmp_path / "td3_her_s0.pt")
+    torch.testing.assert_close(released(td.clone())["action"], adversary(td.clone())["action"])
 
 
 def test_adversary_recipe_needs_a_victim(tmp_path):
