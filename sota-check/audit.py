@@ -11,7 +11,8 @@ For each ``models/<task>/<method>_s<seed>.pt`` and each attack, it runs the Tabl
 ``attack`` section) into ``<out>/<task>/<model>_<attack>.json`` (skipped when it exists),
 then writes ``<out>/<task>/audit.md``: success and robustness (Eq. 4) per method, pooled over
 seeds x episodes, one column pair per attack. ``--learned DIR`` adds ``learned:`` for every
-model with an adversary checkpoint ``DIR/<method>_s<seed>.pt`` (``recipes/adversary.py``).
+model with an adversary checkpoint ``DIR/<method>_s<seed>.pt`` (``recipes/adversary.py``),
+tested at the budget it was trained at; ``--learned DIR1,DIR2`` gives one column per folder.
 The critic attack needs a critic and released policies hold none: it is not in the default
 list.
 
@@ -41,10 +42,20 @@ def models(task: str, root: Path = ROOT / "models") -> list[tuple[str, int, Path
     return out
 
 
-def command(path: Path, seed: int, attack: str, episodes: int, json_out: Path) -> list[str]:
+def command(path: Path, seed: int, attack: str, episodes: int, json_out: Path,
+            scale: float = 1.0) -> list[str]:
     return [sys.executable, "-m", "rgcrl_trl.evaluate", str(path), "--attack", attack,
-            "--episodes", str(episodes), "--seed", str(123_456 + seed),
+            "--episodes", str(episodes), "--budget-episodes", str(episodes),
+            "--budget-scales", f"{scale:g}", "--seed", str(123_456 + seed),
             "--attack-config", str(ROOT / "recipes" / "config_rgcrl.yaml"), "--json", str(json_out)]
+
+
+def adversary_scale(path: Path) -> float:
+    """The budget multiple a learned adversary was trained at (its ``adversary.budget_scale``):
+    it is tested at that budget."""
+    from rgcrl_trl.checkpointing import load_policy_weights
+
+    return float(load_policy_weights(path)["config"]["adversary"]["budget_scale"])
 
 
 def table(results: dict, attacks: list[str]) -> str:
@@ -77,7 +88,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--task", default="Reach")
     p.add_argument("--attacks", default=DEFAULT_ATTACKS)
-    p.add_argument("--learned", default=None, help="folder of adversary checkpoints")
+    p.add_argument("--learned", default=None,
+                   help="comma-separated folders of adversary checkpoints <method>_s<seed>.pt; "
+                        "each is a column 'learned:<folder name>', at its training budget")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--out", default="docs/audit")
     p.add_argument("--dry-run", action="store_true")
@@ -89,14 +102,14 @@ def main(argv=None) -> int:
         p.error(f"no released policy under models/{args.task}/")
     results: dict = {}
     for method, seed, path in found:
-        todo = [(a, a) for a in attacks]
-        if args.learned:
-            adv = Path(args.learned) / f"{method}_s{seed}.pt"
+        todo = [(a, a, 1.0) for a in attacks]
+        for folder in [Path(d) for d in (args.learned or "").split(",") if d]:
+            adv = folder / f"{method}_s{seed}.pt"
             if adv.is_file():
-                todo.append(("learned", f"learned:{adv}"))
-        for label, attack in todo:
-            js = out / f"{method}_s{seed}_{label}.json"
-            cmd = command(path, seed, attack, args.episodes, js)
+                todo.append((f"learned:{folder.name}", f"learned:{adv}", adversary_scale(adv)))
+        for label, attack, scale in todo:
+            js = out / f"{method}_s{seed}_{label.replace(':', '_')}.json"
+            cmd = command(path, seed, attack, args.episodes, js, scale)
             if args.dry_run:
                 print(" ".join(cmd))
                 continue
@@ -107,7 +120,7 @@ def main(argv=None) -> int:
                     return 1
             results.setdefault((method, label), []).append(json.loads(js.read_text()))
     if not args.dry_run:
-        labels = attacks + (["learned"] if any(k[1] == "learned" for k in results) else [])
+        labels = attacks + sorted({k[1] for k in results if k[1].startswith("learned:")})
         (out / "audit.md").write_text(table(results, labels))
         print((out / "audit.md").read_text())
     return 0
