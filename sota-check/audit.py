@@ -91,6 +91,8 @@ def main(argv=None) -> int:
     p.add_argument("--learned", default=None,
                    help="comma-separated folders of adversary checkpoints <method>_s<seed>.pt; "
                         "each is a column 'learned:<folder name>', at its training budget")
+    p.add_argument("--methods", default=None,
+                   help="comma-separated methods to audit (default: every released one)")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--out", default="docs/audit")
     p.add_argument("--dry-run", action="store_true")
@@ -98,8 +100,12 @@ def main(argv=None) -> int:
     attacks = [a for a in args.attacks.split(",") if a]
     out = Path(args.out) / args.task
     found = models(args.task)
+    if args.methods:
+        keep = set(args.methods.split(","))
+        found = [m for m in found if m[0] in keep]
     if not found:
-        p.error(f"no released policy under models/{args.task}/")
+        p.error(f"no released policy under models/{args.task}/"
+                + (f" for the methods {args.methods}" if args.methods else ""))
     results: dict = {}
     for method, seed, path in found:
         todo = [(a, a, 1.0) for a in attacks]
