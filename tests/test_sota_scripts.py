@@ -41,3 +41,20 @@ def test_audit_table_pools_seeds_and_gives_the_ratio():
     assert rows["td3_her f / RGCRL f"].count("|") == rows["td3_her"].count("|")
     assert "10.0x" in rows["td3_her f / RGCRL f"]
     assert [m for m, _, _ in audit.models("Reach")][:1] == ["rddpg_her"]
+
+
+def test_the_adversaries_commands_are_valid_adversary_configs(tmp_path):
+    """sota-check/adversaries.py: every set's training overrides validate, with the victim's
+    seed and the set's budget and reward."""
+    adversaries = script("adversaries")
+    spec = importlib.util.spec_from_file_location("adv_recipe", ROOT / "recipes" / "adversary.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    for name in ("x1_failure", "x4_distance"):
+        m = adversaries.SET.match(name)
+        cmd = adversaries.train_command("Reach", "rgcrl_s2", m["scale"], m["reward"], 3,
+                                        tmp_path / name / "rgcrl_s2")
+        cfg = recipe.validate_adversary(load_config(recipe.CONFIG, cmd[2:]))
+        assert (cfg.env.seed, cfg.adversary.budget_scale, cfg.adversary.reward,
+                cfg.collector.epochs, cfg.resume) == (2, float(m["scale"]), m["reward"], 3, False)
+    assert adversaries.SET.match("x2_fear") is None
