@@ -34,7 +34,7 @@ def train_command(task: str, victim: str, scale: str, reward: str, epochs: int,
     resume = (run_dir / "state.pt").is_file()
     return [sys.executable, str(ROOT / "recipes" / "adversary.py"),
             f"adversary.victim={ROOT / 'models' / task / (victim + '.pt')}",
-            f"adversary.budget_scale={scale}", f"adversary.reward={reward}",
+            f"env.task={task}", f"adversary.budget_scale={scale}", f"adversary.reward={reward}",
             f"collector.epochs={epochs}", f"env.seed={seed}", f"logger.exp_name={run_dir.name}",
             f"logger.out_dir={run_dir.parent}", "logger.backend=csv", "logger.progress_bar=false",
             "threads=1", f"resume={str(resume).lower()}"]

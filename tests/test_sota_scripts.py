@@ -52,9 +52,10 @@ def test_the_adversaries_commands_are_valid_adversary_configs(tmp_path):
     spec.loader.exec_module(recipe)
     for name in ("x1_failure", "x4_distance"):
         m = adversaries.SET.match(name)
-        cmd = adversaries.train_command("Reach", "rgcrl_s2", m["scale"], m["reward"], 3,
-                                        tmp_path / name / "rgcrl_s2")
+        cmd = adversaries.train_command("Push", "rgcrl_s0", m["scale"], m["reward"], 3,
+                                        tmp_path / name / "rgcrl_s0")
         cfg = recipe.validate_adversary(load_config(recipe.CONFIG, cmd[2:]))
-        assert (cfg.env.seed, cfg.adversary.budget_scale, cfg.adversary.reward,
-                cfg.collector.epochs, cfg.resume) == (2, float(m["scale"]), m["reward"], 3, False)
+        assert (cfg.env.task, cfg.env.seed, cfg.adversary.budget_scale, cfg.adversary.reward,
+                cfg.collector.epochs, cfg.resume) == ("Push", 0, float(m["scale"]), m["reward"],
+                                                      3, False)
     assert adversaries.SET.match("x2_fear") is None
