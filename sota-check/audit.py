@@ -93,6 +93,8 @@ def main(argv=None) -> int:
                         "each is a column 'learned:<folder name>', at its training budget")
     p.add_argument("--methods", default=None,
                    help="comma-separated methods to audit (default: every released one)")
+    p.add_argument("--seeds", default=None,
+                   help="comma-separated seeds to audit (default: every released one)")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--out", default="docs/audit")
     p.add_argument("--dry-run", action="store_true")
@@ -103,6 +105,9 @@ def main(argv=None) -> int:
     if args.methods:
         keep = set(args.methods.split(","))
         found = [m for m in found if m[0] in keep]
+    if args.seeds:
+        seeds = {int(x) for x in args.seeds.split(",")}
+        found = [m for m in found if m[1] in seeds]
     if not found:
         p.error(f"no released policy under models/{args.task}/"
                 + (f" for the methods {args.methods}" if args.methods else ""))
