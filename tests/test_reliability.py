@@ -32,7 +32,9 @@ def _start(out, *extra):
                             text=True, env=env)
 
 
-def _wait_for_new_state(path, after=0.0, proc=None, timeout=120.0):
+def _wait_for_new_state(path, after=0.0, proc=None, timeout=600.0):
+    # generous: on a starved machine (a suite at nice 19 beside trainings) a tiny run took
+    # over 120 s to write its first state.pt; a run that ends without it fails at once
     t0 = time.time()
     while not (path.is_file() and path.stat().st_mtime_ns > after):
         if proc is not None and proc.poll() is not None:
