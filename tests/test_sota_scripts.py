@@ -3,6 +3,7 @@ import importlib.util
 from pathlib import Path
 
 from rgcrl_trl.config import load_config, validate_rgcrl
+from test_recipes import load_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 RGCRL_CFG = ROOT / "recipes" / "config_rgcrl.yaml"
@@ -47,9 +48,7 @@ def test_the_adversaries_commands_are_valid_adversary_configs(tmp_path):
     """sota-check/adversaries.py: every set's training overrides validate, with the victim's
     seed and the set's budget and reward."""
     adversaries = script("adversaries")
-    spec = importlib.util.spec_from_file_location("adv_recipe", ROOT / "recipes" / "adversary.py")
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
+    recipe = load_recipe("adversary")
     for name in ("x1_failure", "x4_distance"):
         m = adversaries.SET.match(name)
         cmd = adversaries.train_command("Push", "rgcrl_s0", m["scale"], m["reward"], 3,
