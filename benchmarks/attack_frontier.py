@@ -62,6 +62,9 @@ def variants() -> dict[str, tuple[str, dict]]:
     for j, r in ((1, 2), (2, 2), (2, 3), (3, 2)):
         v[f"whitebox frank_wolfe J={j}, {r} starts"] = (
             "whitebox", dict(step_rule="frank_wolfe", steps=j, restarts=r))
+    for k in (1, 2, 4):
+        v[f"whitebox jacobian, {k} candidate{'s' if k > 1 else ''}"] = (
+            "whitebox", dict(step_rule="jacobian", candidates=k))
     for n in (10, 40):
         v[f"random search n={n}"] = ("random", dict(n_samples=n))
     v["random vertex search n=10"] = ("random", dict(n_samples=10, vertices=True))

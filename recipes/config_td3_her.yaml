@@ -38,7 +38,9 @@ attack:                    # the mixed attack (Eq. 3): every method is evaluated
   whitebox_steps: 1        # J (paper: not given); with the vertex rule and 2 starts, 1 step reaches 0.91-0.94 of the exact optimum (docs/attacks.md)
   whitebox_restarts: 2     # independent random starts per state, the best kept (step_rule=frank_wolfe; paper: not given)
   step_rule: frank_wolfe   # white-box step: "frank_wolfe" (vertex of each ball along grad f, best iterate kept; docs/attacks.md) |
+                           # "jacobian" (exact optimum of the linearised f over the vertices, from the policy's Jacobian) |
                            # "normalized" (Eq. 8's direction, rate step_size * budget / |grad|_1) | "paper" (literal Eq. 6-9 with eta, xi)
+  whitebox_candidates: 1   # step_rule=jacobian: the K best linearised vertices checked with f (1: none checked)
   step_size: 0.25          # fraction of each budget per white-box step (step_rule=normalized)
   eta: 0.01                # Table I, white-box learning rate on Delta (Eq. 8; step_rule=paper)
   xi: 0.01                 # white-box dual learning rate (Eq. 9; step_rule=normalized|paper; paper: not given)

@@ -568,6 +568,7 @@ def test_projection_holds_the_radius_for_far_away_inputs(d, n, seed, scale, r):
 @pytest.mark.parametrize("name,kwargs", [
     ("whitebox", {}), ("whitebox", dict(step_rule="normalized", steps=3)),
     ("whitebox", dict(step_rule="paper", eta=10.0, steps=3)),   # the issue's overshooting case
+    ("whitebox", dict(step_rule="jacobian")), ("whitebox", dict(step_rule="jacobian", candidates=3)),
     ("blackbox", FAST_BB), ("blackbox", dict(fit_steps=2, **FAST_BB)),
     ("random", dict(n_samples=3)), ("gaussian", {}), ("vertex", {}),
     ("critic", dict(steps=3, step_rule="paper", eta=10.0)),
@@ -654,6 +655,77 @@ def test_frank_wolfe_steps_ascend_on_a_linear_policy_and_beat_the_lagrangian(rea
                           **budget).divergence(states).mean()
     assert fw >= 0.85 * opt, float(fw / opt)         # measured: 0.88 (this random Reach policy)
     assert fw > 1.2 * lag, float(fw / lag)            # measured: 1.46x
+
+
+def test_jacobian_rule_is_the_exact_optimum_for_a_linear_policy():
+    """For a linear policy the linearised f is f: the Jacobian rule's pick equals the vertex
+    enumeration's optimum state by state (two balls: the Gram scoring; one ball: a zero
+    budget), from one policy call, without evaluating f."""
+    actor = _linear_policy()
+    td = batch_td((48,), 5, 2)
+    for budget in (dict(delta_m=0.2, delta_a=0.1), dict(delta_m=0.0, delta_a=0.1),
+                   dict(delta_m=0.3, delta_a=0.0)):
+        with torch.no_grad():
+            opt = make_attack("vertex", actor, **budget).divergence(td)
+            jac = make_attack("whitebox", actor, step_rule="jacobian", **budget)
+            d = jac.perturb(td)
+            assert jac.n_policy_calls == 1                       # no clean forward, no check
+            f = jac.divergence(td, d)
+        torch.testing.assert_close(f, opt, rtol=1e-5, atol=1e-7)
+        assert jac.perturbation.is_feasible(jac.last_delta, (5,), rtol=1e-6, atol=0).all()
+
+
+def test_jacobian_rule_candidates_and_several_keys(reach):
+    """On a network, K > 1 candidates checked with f are never worse than the linear optimum,
+    state by state; with two perturbed keys (four balls) block-coordinate ascent reaches
+    the vertex optimum of a linear policy on most states; bad arguments are named."""
+    _, actor, _, _, states = reach
+    budget = dict(delta_m=0.002, delta_a=0.002)
+    with torch.no_grad():
+        f1 = make_attack("whitebox", actor, step_rule="jacobian", **budget).divergence(states)
+        f4 = make_attack("whitebox", actor, step_rule="jacobian", candidates=4,
+                         **budget).divergence(states)
+    assert (f4 >= f1 - 1e-7).all() and f4.mean() > f1.mean()
+
+    class _Lin2(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = nn.Linear(3 + 2 + 2, 3)
+
+        def forward(self, obs, goal, ach):
+            return self.lin(torch.cat([obs, goal, ach], -1))
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        lin2 = TensorDictModule(_Lin2(), ["observation", "desired_goal", "achieved_goal"],
+                                ["action"])
+    g = torch.Generator().manual_seed(3)
+    td = TensorDict(observation=torch.randn(64, 3, generator=g),
+                    desired_goal=torch.randn(64, 2, generator=g),
+                    achieved_goal=torch.randn(64, 2, generator=g), batch_size=[64])
+    kw = dict(delta_m=0.2, delta_a=0.1, keys=["observation", "achieved_goal"])
+    with torch.no_grad():
+        opt = make_attack("vertex", lin2, **kw).divergence(td)
+        jac = make_attack("whitebox", lin2, step_rule="jacobian", **kw)
+        f = jac.divergence(td)
+    assert jac.perturbation.is_feasible(jac.last_delta, (3, 2), rtol=1e-6, atol=0).all()
+    assert (f <= opt * (1 + 1e-5)).all()
+    assert float((f >= opt * (1 - 1e-5)).float().mean()) >= 0.9   # measured: 1.0
+    with pytest.raises(ValueError, match="candidates=2"):
+        make_attack("whitebox", lin2, step_rule="jacobian", candidates=2, **kw).perturb(td)
+    with pytest.raises(ValueError, match="candidates"):
+        WhiteBoxAttack(lin2, step_rule="jacobian", candidates=0)
+
+
+def test_mixed_attack_lets_the_jacobian_white_box_skip_the_clean_forward(reach):
+    """The mixed attack computes pi(s||g) only for the sub-attack drawn that needs it: a
+    Jacobian white-box call is one policy call, a black-box call still gets its clean action."""
+    _, actor, _, _, states = reach
+    for omega, calls in ((0.0, 1), (1.0, 1 + FAST_BB["iterations"])):
+        mixed = make_attack("mixed", actor, seed=0, delta_m=0.002, delta_a=0.002, omega=omega,
+                            whitebox=dict(step_rule="jacobian"), blackbox=FAST_BB)
+        with torch.no_grad():
+            mixed.perturb(states)
+        assert mixed.n_policy_calls == calls, (omega, mixed.n_policy_calls)
 
 
 def test_vertex_attack_refuses_a_blown_up_set():

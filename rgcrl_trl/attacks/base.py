@@ -224,6 +224,9 @@ class DeltaAttack(Attack):
             delta = P.zeros(flat.shape[0], dims, device=flat.device)
             self.last_delta = delta
             return {k: v.clone() for k, v in obs.items()}
+        if clean_action is None and self.needs_clean_action:   # e.g. a member of MixedAttack
+            with torch.no_grad():
+                clean_action = self.objective.action(flat).detach()
         delta = self._search(flat, obs, clean_action, dims)
         self.last_delta = delta
         return P.apply(obs, delta, dims)

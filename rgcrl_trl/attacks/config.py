@@ -34,7 +34,8 @@ def make_mixed_attack(cfg_attack: Mapping, policy, *, seed: int | None = None, o
         whitebox={"steps": cfg_attack["whitebox_steps"], "eta": cfg_attack["eta"],
                   "xi": cfg_attack["xi"], "step_rule": cfg_attack["step_rule"],
                   "step_size": cfg_attack["step_size"],
-                  "restarts": cfg_attack.get("whitebox_restarts", 1)},
+                  "restarts": cfg_attack.get("whitebox_restarts", 1),
+                  "candidates": cfg_attack.get("whitebox_candidates", 1)},
         blackbox={"iterations": cfg_attack["blackbox_iterations"], "beta": cfg_attack["ucb_beta"],
                   # sections saved before the field existed ran with the class default, 256
                   "n_candidates": cfg_attack.get("blackbox_candidates", 256)},
@@ -87,7 +88,8 @@ def attack_from_config(name: str, policy, attack_cfg, *, scale: float = 1.0,
              "step_size": cfg["step_size"]} if "whitebox_steps" in cfg else {}
     if name == "whitebox":
         return make_attack("whitebox", policy, seed=seed, xi=cfg.get("xi", 0.01),
-                           restarts=cfg.get("whitebox_restarts", 1), **steps, **budget, **out)
+                           restarts=cfg.get("whitebox_restarts", 1),
+                           candidates=cfg.get("whitebox_candidates", 1), **steps, **budget, **out)
     if name == "critic":
         return make_attack("critic", policy, seed=seed, critic=critic, **steps, **budget, **out)
     if name == "blackbox" and "blackbox_iterations" in cfg:

@@ -69,6 +69,9 @@ class MixedAttack(Attack):
         self.last_kind: str | None = None
         self.last_blackbox: torch.Tensor | None = None
 
+    #: pi(s||g) is computed by the sub-attack drawn, if it needs it
+    needs_clean_action = False
+
     def _attack(self, flat, clean_action, dims):
         n, dev = flat.shape[0], flat.device
         if self.draw == "call":

@@ -13,6 +13,12 @@ every sample of a batch. Three step rules, all ending feasible:
   trained TD3-HER Reach policies and on cloned controllers, at about a quarter of the cost
   of ten Lagrangian steps, which reach 0.5-0.8 (``docs/attacks.md``,
   ``benchmarks/attack_frontier.py``).
+* ``"jacobian"``: no iteration. The policy's Jacobian w.r.t. ``Delta`` at ``Delta_bar`` (one
+  forward, one batched backward) gives every vertex's first-order action change, and the
+  vertex of largest linearised ``f`` is picked in closed form
+  (:meth:`WhiteBoxAttack._search_jacobian`); ``candidates > 1`` checks the best few with
+  ``f``. Exact for a linear policy; on trained Push policies the linear ranking is wrong on
+  some states (``docs/attacks.md``, frontier of 2026-12-16).
 * ``"normalized"`` and ``"paper"``: the paper's Lagrangian method, with one dual variable
   per constraint (``alpha^m`` for the multiplicative ball, ``alpha^a`` for the additive
   one), by ``J`` simultaneous steps
@@ -64,7 +70,7 @@ from .base import DeltaAttack
 
 __all__ = ["WhiteBoxAttack"]
 
-STEP_RULES = ("frank_wolfe", "normalized", "paper")
+STEP_RULES = ("frank_wolfe", "jacobian", "normalized", "paper")
 
 
 class WhiteBoxAttack(DeltaAttack):
@@ -81,6 +87,8 @@ class WhiteBoxAttack(DeltaAttack):
         random_start: uniform start inside the budget (default True); else ``Delta_bar``.
         restarts: independent random starts per state, the best kept (vertex rule only;
             default 1).
+        candidates: ``"jacobian"`` rule only: the ``K`` best linearised vertices checked
+            with ``f`` (default 1: the linear optimum, ``f`` not evaluated).
 
     After a call, ``last_alpha`` holds the final duals, shape ``(N, 2 * n_keys)`` (``None``
     for the vertex rule, which has no dual).
@@ -95,8 +103,10 @@ class WhiteBoxAttack(DeltaAttack):
                  steps: int = 2, eta: float = 0.01, xi: float = 0.01,
                  step_rule: str = "frank_wolfe", step_size: float = 0.25,
                  project_every_step: bool = False, random_start: bool = True,
-                 restarts: int = 1, **kwargs):
+                 restarts: int = 1, candidates: int = 1, **kwargs):
         super().__init__(policy, delta_m, delta_a, **kwargs)
+        if not (isinstance(candidates, int) and candidates >= 1):
+            raise ValueError(f"candidates must be an int >= 1, got {candidates!r}")
         if not (isinstance(steps, int) and steps >= 0):
             raise ValueError(f"steps must be an int >= 0, got {steps!r}")
         if not (isinstance(restarts, int) and restarts >= 1):
@@ -109,12 +119,20 @@ class WhiteBoxAttack(DeltaAttack):
         self.steps, self.eta, self.xi = steps, float(eta), float(xi)
         self.step_rule, self.step_size = step_rule, float(step_size)
         self.project_every_step, self.random_start = bool(project_every_step), bool(random_start)
-        self.restarts = restarts
+        self.restarts, self.candidates = restarts, candidates
         self.last_alpha: torch.Tensor | None = None
+
+    @property
+    def needs_clean_action(self) -> bool:
+        # the Jacobian rule takes pi(s||g) from its own forward, and needs it only to check
+        # its candidates with f
+        return self.step_rule != "jacobian" or self.candidates > 1
 
     def _search(self, flat, obs, clean_action, dims):
         if self.step_rule == "frank_wolfe":
             return self._search_frank_wolfe(flat, obs, clean_action, dims)
+        if self.step_rule == "jacobian":
+            return self._search_jacobian(flat, obs, clean_action, dims)
         P, n, dev = self.perturbation, flat.shape[0], flat.device
         radii = P.radii(dims, dev)                    # (n_blocks,)
         active = radii > 0
@@ -185,3 +203,82 @@ class WhiteBoxAttack(DeltaAttack):
                 best = best.reshape(R, n, -1)[i, torch.arange(n, device=dev)]
         self.last_alpha = None
         return P.project(best.detach(), dims)
+
+    def _search_jacobian(self, flat, obs, clean_action, dims):
+        """The exact maximiser of the linearised ``f`` over the vertices of the set.
+
+        One forward at ``Delta_bar`` and one batched backward give the policy's Jacobian
+        ``J = d pi / d Delta`` (``A`` vector-Jacobian products, ``A`` the action size). A
+        vertex puts ``+-r_b`` on one coordinate ``i_b`` of every ball ``b``, so the linearised
+        action change is ``u = sum_b sigma_b r_b J[:, i_b]`` and ``f ~ ||u||``: with one or two
+        active balls (one perturbed key) every ``(i_1, i_2, sign)`` is scored in closed form,
+        ``|c_1|^2 + |c_2|^2 + 2 |c_1 . c_2|`` (a batched Gram product), and the best is exact
+        for the linearised problem; with more balls, block-coordinate ascent (3 sweeps). With
+        ``candidates = K > 1`` the ``K`` best vertices are checked with ``f`` itself (one
+        forward of ``K N`` rows) and the best is kept; ``K = 1`` returns the linear optimum
+        without evaluating ``f``. No random start, no step size; always feasible.
+        """
+        P, n, dev = self.perturbation, flat.shape[0], flat.device
+        balls = [b for b in P.blocks(dims) if b.radius > 0]
+        K = self.candidates
+        if K > 1 and len(balls) > 2:
+            raise ValueError(f"candidates={K} > 1 needs at most two active balls (one perturbed "
+                             f"key); got {len(balls)}")
+        zero = P.zeros(n, dims, device=dev).requires_grad_(True)
+        action = self.objective.action(flat, P.apply(obs, zero, dims))           # (N, A)
+        a_dim = action.shape[-1]
+        basis = torch.eye(a_dim, device=dev, dtype=action.dtype).unsqueeze(1).expand(
+            a_dim, n, a_dim)
+        (jac,) = torch.autograd.grad(action, zero, basis, is_grads_batched=True)  # (A, N, size)
+        with torch.no_grad():
+            # the action change of the vertex +r_b e_i of ball b: (N, d_b, A)
+            cols = [jac[..., b.start:b.stop].permute(1, 2, 0) * b.radius for b in balls]
+            index, sign = _linear_vertices(cols, K)                  # per ball, (N, K) each
+            delta = torch.zeros(n, K, P.size(dims), device=dev, dtype=zero.dtype)
+            for b, i, s in zip(balls, index, sign):
+                delta[..., b.start:b.stop].scatter_(-1, i.unsqueeze(-1),
+                                                    (s * b.radius).unsqueeze(-1))
+            if K == 1:
+                return delta[:, 0]
+            if clean_action is None:
+                clean_action = action.detach()
+            big = flat.unsqueeze(1).expand(n, K).reshape(n * K)
+            big_obs = {k: v.unsqueeze(1).expand(n, K, v.shape[-1]).reshape(n * K, -1)
+                       for k, v in obs.items()}
+            ca = clean_action.unsqueeze(1).expand(n, K, a_dim).reshape(n * K, a_dim)
+            f = self._f(big, big_obs, delta.reshape(n * K, -1), dims, ca).reshape(n, K)
+            return delta[torch.arange(n, device=dev), f.argmax(-1)]
+
+
+def _linear_vertices(cols: list[torch.Tensor], k: int):
+    """The ``k`` vertices of largest ``||sum_b sigma_b cols_b[i_b]||`` (see
+    :meth:`WhiteBoxAttack._search_jacobian`): per ball, the coordinate ``(N, k)`` and the sign
+    ``(N, k)``. ``cols`` are ``(N, d_b, A)``; exact for one or two balls."""
+    n = cols[0].shape[0]
+    if len(cols) == 1:      # +-c_i have the same norm: both signs of each coordinate, ranked
+        score = cols[0].square().sum(-1).repeat_interleave(2, -1)           # (N, 2 d)
+        top = score.topk(min(k, score.shape[-1]), -1).indices
+        return [top // 2], [1.0 - 2.0 * (top % 2)]
+    if len(cols) == 2:
+        c1, c2 = cols
+        d2 = c2.shape[1]
+        gram = c1 @ c2.transpose(-1, -2)                                     # (N, d1, d2)
+        base = c1.square().sum(-1).unsqueeze(-1) + c2.square().sum(-1).unsqueeze(-2)
+        score = torch.stack([base + 2 * gram, base - 2 * gram], -1)          # sigma_2 = +-1
+        top = score.reshape(n, -1).topk(min(k, score[0].numel()), -1).indices
+        pair, flip = top // 2, top % 2
+        return [pair // d2, pair % d2], [torch.ones_like(top, dtype=c1.dtype),
+                                          1.0 - 2.0 * flip]
+    # block-coordinate ascent: ball by ball, the best vertex given the others' sum
+    index = [torch.zeros(n, dtype=torch.long, device=cols[0].device) for _ in cols]
+    sign = [torch.zeros(n, dtype=cols[0].dtype, device=cols[0].device) for _ in cols]
+    rows = torch.arange(n, device=cols[0].device)
+    total = torch.zeros_like(cols[0][:, 0])
+    for _ in range(3):
+        for b, c in enumerate(cols):
+            rest = total - sign[b].unsqueeze(-1) * c[rows, index[b]]
+            dot = (c @ rest.unsqueeze(-1)).squeeze(-1)                       # (N, d_b)
+            index[b] = (c.square().sum(-1) + 2 * dot.abs()).argmax(-1)
+            sign[b] = torch.where(dot[rows, index[b]] < 0, -1.0, 1.0).to(c.dtype)
+            total = rest + sign[b].unsqueeze(-1) * c[rows, index[b]]
+    return [i.unsqueeze(-1) for i in index], [s.unsqueeze(-1) for s in sign]
