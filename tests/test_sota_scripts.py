@@ -58,3 +58,31 @@ def test_the_adversaries_commands_are_valid_adversary_configs(tmp_path):
                 cfg.collector.epochs, cfg.resume) == ("Push", 0, float(m["scale"]), m["reward"],
                                                       3, False)
     assert adversaries.SET.match("x2_fear") is None
+
+
+def test_breakdown_pools_each_multiple_over_seeds_and_draws_the_figure(tmp_path):
+    """sota-check/breakdown.py: per (method, multiple) the episodes of every seed are pooled,
+    multiples stay apart, and the figure is written; bad multiples are refused by name."""
+    import pytest
+
+    breakdown = script("breakdown")
+
+    def ev(per_scale):
+        return {"attacked": [{"scale": s, "successes": succ, "robustness_per_episode": f}
+                             for s, succ, f in per_scale]}
+    results = {"td3_her": [ev([(1.0, [1.0, 1.0], [0.1, 0.1]), (4.0, [0.0, 1.0], [0.4, 0.6])]),
+                           ev([(1.0, [1.0, 0.0], [0.1, 0.3]), (4.0, [0.0, 0.0], [0.5, 0.5])])],
+               "rgcrl": [ev([(1.0, [1.0, 1.0], [0.01, 0.01])])]}
+    rows = breakdown.pool(results, "Reach")
+    by = {(r["method"], r["scale"]): r for r in rows}
+    assert set(by) == {("td3_her", 1.0), ("td3_her", 4.0), ("rgcrl", 1.0)}
+    assert by["td3_her", 4.0]["episodes"] == 4 and by["td3_her", 4.0]["seeds"] == 2
+    assert abs(by["td3_her", 4.0]["success"] - 0.25) < 1e-12
+    assert abs(by["td3_her", 1.0]["robustness"] - 0.15) < 1e-12
+    assert "| td3_her | 4 | 2 | 4 | 0.250 ± 0.433 | 0.5000 ± 0.0707 |" in breakdown.table(rows)
+    from rgcrl_trl.sweep.figures import plot_budget
+    plot_budget(rows, tmp_path / "b.png", attack="strongest", log_x=True)
+    assert (tmp_path / "b.png").stat().st_size > 1000
+    for bad in ("1,-2", "x"):
+        with pytest.raises(SystemExit):
+            breakdown.main(["--scales", bad, "--dry-run"])

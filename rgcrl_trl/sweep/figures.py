@@ -77,8 +77,10 @@ def plot_bars(rows: Sequence[dict], key: str, path: Path, ylabel: str) -> None:
     plt.close(fig)
 
 
-def plot_budget(rows: Sequence[dict], path: Path) -> None:
-    """Success (top) and robustness (bottom) against the budget multiple, per task."""
+def plot_budget(rows: Sequence[dict], path: Path, *, attack: str = "", log_x: bool = False
+                ) -> None:
+    """Success (top) and robustness (bottom) against the budget multiple, per task
+    (``attack`` names the attack in the labels; ``log_x`` for multiples spanning decades)."""
     plt = _pyplot()
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     fig, axes = plt.subplots(2, len(tasks), figsize=(4.5 * len(tasks), 6), squeeze=False)
@@ -91,9 +93,13 @@ def plot_budget(rows: Sequence[dict], path: Path) -> None:
                 axes[row][col].errorbar(xs, [r[key] for r in pts],
                                         yerr=[r[f"{key}_std"] for r in pts], marker="o",
                                         capsize=3, label=_label(method))
-        axes[0][col].set(title=task, ylabel="success rate (attacked)", ylim=(-0.05, 1.1))
+        under = f"attacked: {attack}" if attack else "attacked"
+        axes[0][col].set(title=task, ylabel=f"success rate ({under})", ylim=(-0.05, 1.1))
         axes[1][col].set(xlabel="budget multiple (x delta_m, delta_a)",
                          ylabel="robustness, Eq. 4 (lower is better)")
+        if log_x:
+            for row in range(2):
+                axes[row][col].set_xscale("log", base=2)
         axes[0][col].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

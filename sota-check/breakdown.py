@@ -1,0 +1,130 @@
+"""Breakdown curves (issue 15, item 3; issue 17, item 3): success and robustness of every
+released policy of a task against the budget multiple, under one attack.
+
+    python sota-check/breakdown.py --task Reach --attack strongest --scales 1,2,4,8,16,32 --dry-run
+    python sota-check/breakdown.py --task Push --attack mixed --scales 1,4,16,32,64 \
+        [--methods td3_her,rgcrl] [--seeds 0] [--episodes 20] [--out docs/breakdown]
+
+For each ``models/<task>/<method>_s<seed>.pt`` it runs the Table II protocol at every multiple
+in one evaluation (``python -m rgcrl_trl.evaluate MODEL --attack A --budget-scales S
+--budget-episodes N --seed 123456+seed --attack-config recipes/config_rgcrl.yaml --json``;
+the budget of the recipes' ``attack`` section times each multiple), into
+``<out>/<task>/<attack>/<method>_s<seed>.json`` (skipped when it exists: a curve is extended
+by rerunning with more multiples only if its JSON is removed). It then pools each method over
+seeds x episodes into ``<out>/<task>/<attack>/breakdown.csv`` and ``breakdown.md``, and draws
+``<out>/<task>_<attack>.png`` (success and f against the multiple, log scale): where each
+method breaks, and whether RGCRL's lower f buys success under larger attacks.
+
+What it does not do: it does not train (the policies must be released), and ``learned:`` is
+not a valid attack here (an adversary is trained at one budget).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "sota-check"))
+from audit import models  # noqa: E402  (the released policies of a task)
+
+
+def command(path: Path, seed: int, attack: str, scales: list[float], episodes: int,
+            json_out: Path) -> list[str]:
+    return [sys.executable, "-m", "rgcrl_trl.evaluate", str(path), "--attack", attack,
+            "--episodes", str(episodes), "--budget-episodes", str(episodes),
+            "--budget-scales", ",".join(f"{s:g}" for s in scales), "--seed", str(123_456 + seed),
+            "--attack-config", str(ROOT / "recipes" / "config_rgcrl.yaml"), "--json", str(json_out)]
+
+
+def pool(results: dict, task: str) -> list[dict]:
+    """``results[method] = [eval JSON, ...]`` -> one row per (method, multiple), pooled over
+    seeds x episodes (the rows of :func:`rgcrl_trl.sweep.figures.plot_budget`)."""
+    rows = []
+    for method, runs in sorted(results.items()):
+        scales = sorted({b["scale"] for r in runs for b in r["attacked"]})
+        for scale in scales:
+            parts = [b for r in runs for b in r["attacked"] if b["scale"] == scale]
+            succ = [s for b in parts for s in b["successes"]]
+            rob = [x for b in parts for x in b["robustness_per_episode"]]
+            rows.append({"task": task, "method": method, "scale": scale, "seeds": len(parts),
+                         "episodes": len(succ), "success": statistics.fmean(succ),
+                         "success_std": statistics.pstdev(succ),
+                         "robustness": statistics.fmean(rob),
+                         "robustness_std": statistics.pstdev(rob)})
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    lines = ["| method | multiple | seeds | episodes | success | robustness (f) |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        lines.append(f"| {r['method']} | {r['scale']:g} | {r['seeds']} | {r['episodes']} | "
+                     f"{r['success']:.3f} ± {r['success_std']:.3f} | "
+                     f"{r['robustness']:.4f} ± {r['robustness_std']:.4f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--task", default="Reach")
+    p.add_argument("--attack", default="strongest")
+    p.add_argument("--scales", default="1,2,4,8,16,32")
+    p.add_argument("--methods", default=None, help="comma-separated (default: every released one)")
+    p.add_argument("--seeds", default=None, help="comma-separated (default: every released one)")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--out", default="docs/breakdown")
+    p.add_argument("--dry-run", action="store_true")
+    args = p.parse_args(argv)
+    if args.attack.startswith("learned:"):
+        p.error("a learned adversary is trained at one budget: use sota-check/audit.py --learned")
+    try:
+        scales = [float(s) for s in args.scales.split(",") if s.strip()]
+    except ValueError:
+        p.error(f"--scales must be comma-separated numbers, got {args.scales!r}")
+    if not scales or any(not (s > 0) for s in scales):
+        p.error(f"--scales must be numbers > 0, got {args.scales!r}")
+    found = models(args.task)
+    if args.methods:
+        keep = set(args.methods.split(","))
+        found = [m for m in found if m[0] in keep]
+    if args.seeds:
+        keep_seeds = {int(x) for x in args.seeds.split(",")}
+        found = [m for m in found if m[1] in keep_seeds]
+    if not found:
+        p.error(f"no released policy under models/{args.task}/ matches")
+    out = Path(args.out).resolve() / args.task / args.attack
+    results: dict = {}
+    for method, seed, path in found:
+        js = out / f"{method}_s{seed}.json"
+        cmd = command(path, seed, args.attack, scales, args.episodes, js)
+        if args.dry_run:
+            print(" ".join(cmd))
+            continue
+        if not js.is_file():
+            out.mkdir(parents=True, exist_ok=True)
+            print(f"[breakdown] {method} s{seed}: {args.attack} at {args.scales}", flush=True)
+            if subprocess.run(cmd, cwd=ROOT, stdout=subprocess.DEVNULL).returncode != 0:
+                print(f"[breakdown] failed: {' '.join(cmd)}", file=sys.stderr)
+                return 1
+        results.setdefault(method, []).append(json.loads(js.read_text()))
+    if args.dry_run:
+        return 0
+    rows = pool(results, args.task)
+    (out / "breakdown.md").write_text(table(rows))
+    with (out / "breakdown.csv").open("w") as fh:
+        keys = list(rows[0])
+        fh.write(",".join(keys) + "\n")
+        fh.writelines(",".join(str(r[k]) for k in keys) + "\n" for r in rows)
+    from rgcrl_trl.sweep.figures import plot_budget
+    plot_budget(rows, out.parent.parent / f"{args.task}_{args.attack}.png", attack=args.attack,
+                log_x=True)
+    print((out / "breakdown.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
