@@ -23,7 +23,8 @@ from torchrl.envs import TransformedEnv
 from torchrl.objectives import SoftUpdate
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
-from rgcrl_trl.attacks.learned import ADVERSARY_REWARDS, AdversaryMDP, AdversaryReward
+from rgcrl_trl.attacks.learned import (ADVERSARY_REWARDS, OUTPUT_MAPS, AdversaryMDP,
+                                      AdversaryReward)
 from rgcrl_trl.attacks.perturbation import PerturbationSet
 from rgcrl_trl.checkpointing import load_policy
 from rgcrl_trl.config import ConfigError, load_config, validate
@@ -49,6 +50,12 @@ def validate_adversary(cfg):
     if cfg.adversary.reward not in ADVERSARY_REWARDS:
         raise ConfigError(f"adversary.reward={cfg.adversary.reward!r} is invalid: must be one "
                           f"of {list(ADVERSARY_REWARDS)}")
+    if cfg.adversary.output_map not in OUTPUT_MAPS:
+        raise ConfigError(f"adversary.output_map={cfg.adversary.output_map!r} is invalid: must "
+                          f"be one of {list(OUTPUT_MAPS)}")
+    p = cfg.adversary.sharpness
+    if not (isinstance(p, (int, float)) and 1 <= p <= 64):
+        raise ConfigError(f"adversary.sharpness={p!r} is invalid: must be a number in [1, 64]")
     return cfg
 
 
@@ -61,8 +68,9 @@ def make_adversary_envs(cfg, victim):
     envs = [make_env(cfg.env.task, seed=seed, max_episode_steps=T)
             for seed in (cfg.env.seed, eval_seed(cfg))]
     reward_fn = AdversaryReward(goal_reward_fn(envs[0]), cfg.adversary.reward)
-    return (*(TransformedEnv(e, AdversaryMDP(victim, P, reward_fn=reward_fn)) for e in envs),
-            reward_fn)
+    out = {"output_map": cfg.adversary.output_map, "sharpness": float(cfg.adversary.sharpness)}
+    return (*(TransformedEnv(e, AdversaryMDP(victim, P, reward_fn=reward_fn, **out))
+              for e in envs), reward_fn)
 
 
 def main(overrides=None):

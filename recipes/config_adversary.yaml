@@ -8,6 +8,9 @@ adversary:
   budget_scale: 1.0        # multiple of the attack section's delta_m, delta_a the adversary may use
   reward: failure          # failure: +1 per step the victim is off the goal (sparse); distance: the victim's
                            # distance to the goal / the success threshold (shaped, dense: for victims that never fail)
+  output_map: project      # how the adversary's u in [-1,1]^2d becomes Delta: project (r*u projected onto each L1 ball) |
+                           # sharpen (the radius shared in proportion to |u_i|^sharpness: vertices, the maximisers, are easy to reach)
+  sharpness: 8.0           # the power p of output_map=sharpen
 replay:
   relabel_ratio: 0.0       # no hindsight relabelling: a relabelled goal would change the victim's task
 eval:

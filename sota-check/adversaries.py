@@ -4,9 +4,9 @@
     python sota-check/adversaries.py [--task Reach] [--victims td3_her_s0,rgcrl_s0]
         [--sets x1_failure,x1_distance,x4_distance] [--epochs 10] [--out runs/adversaries]
 
-For every victim ``models/<task>/<victim>.pt`` and every set ``x<scale>_<reward>`` it trains
-one adversary with ``recipes/adversary.py`` (``adversary.budget_scale=<scale>``,
-``adversary.reward=<reward>``, ``env.seed`` = the victim's seed, ``collector.epochs``) into
+For every victim ``models/<task>/<victim>.pt`` and every set ``x<scale>_<reward>[_sharpen]`` it
+trains one adversary with ``recipes/adversary.py`` (``adversary.budget_scale=<scale>``,
+``adversary.reward=<reward>``, ``adversary.output_map=sharpen`` with the suffix, ``env.seed`` = the victim's seed, ``collector.epochs``) into
 ``<out>/<task>/<set>/<victim>`` (resumed from its ``state.pt`` if one is there, skipped when
 its ``checkpoint.pt`` exists), then releases it as
 ``models/adversaries/<task>/<set>/<victim>.pt`` (``python -m rgcrl_trl.export``). The audit
@@ -25,11 +25,11 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SET = re.compile(r"^x(?P<scale>[0-9.]+)_(?P<reward>failure|distance)$")
+SET = re.compile(r"^x(?P<scale>[0-9.]+)_(?P<reward>failure|distance)(?:_(?P<map>sharpen))?$")
 
 
 def train_command(task: str, victim: str, scale: str, reward: str, epochs: int,
-                  run_dir: Path) -> list[str]:
+                  run_dir: Path, output_map: str | None = None) -> list[str]:
     seed = victim.rpartition("_s")[2]
     resume = (run_dir / "state.pt").is_file()
     return [sys.executable, str(ROOT / "recipes" / "adversary.py"),
@@ -37,7 +37,8 @@ def train_command(task: str, victim: str, scale: str, reward: str, epochs: int,
             f"env.task={task}", f"adversary.budget_scale={scale}", f"adversary.reward={reward}",
             f"collector.epochs={epochs}", f"env.seed={seed}", f"logger.exp_name={run_dir.name}",
             f"logger.out_dir={run_dir.parent}", "logger.backend=csv", "logger.progress_bar=false",
-            "threads=1", f"resume={str(resume).lower()}"]
+            "threads=1", f"resume={str(resume).lower()}",
+            f"adversary.output_map={output_map or 'project'}"]
 
 
 def export_command(run_dir: Path, dest: Path, commit: str | None) -> list[str]:
@@ -52,7 +53,8 @@ def main(argv=None) -> int:
                    help="comma-separated models/<task>/<victim>.pt names (default: td3_her and "
                         "rgcrl seeds 0-2)")
     p.add_argument("--sets", default="x1_failure,x1_distance,x4_distance",
-                   help="comma-separated x<budget scale>_<failure|distance>")
+                   help="comma-separated x<budget scale>_<failure|distance>[_sharpen] "
+                        "(_sharpen: adversary.output_map=sharpen)")
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--out", default="runs/adversaries")
     p.add_argument("--commit", default=None, help="the commit recorded in the released files")
@@ -63,7 +65,7 @@ def main(argv=None) -> int:
     sets = [s for s in args.sets.split(",") if s]
     bad = [s for s in sets if not SET.match(s)]
     if bad:
-        p.error(f"sets {bad} are not of the form x<scale>_<failure|distance>")
+        p.error(f"sets {bad} are not of the form x<scale>_<failure|distance>[_sharpen]")
     missing = [v for v in victims if not (ROOT / "models" / args.task / f"{v}.pt").is_file()]
     if missing:
         p.error(f"no released policy models/{args.task}/<victim>.pt for {missing}")
@@ -75,7 +77,8 @@ def main(argv=None) -> int:
             run_dir = Path(args.out).resolve() / args.task / name / victim
             dest = ROOT / "models" / "adversaries" / args.task / name / f"{victim}.pt"
             steps = [] if (run_dir / "checkpoint.pt").is_file() else \
-                [train_command(args.task, victim, m["scale"], m["reward"], args.epochs, run_dir)]
+                [train_command(args.task, victim, m["scale"], m["reward"], args.epochs, run_dir,
+                               m["map"])]
             if not dest.is_file():
                 steps.append(export_command(run_dir, dest, args.commit))
             for cmd in steps:

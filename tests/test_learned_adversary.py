@@ -27,6 +27,33 @@ def test_adversary_outputs_map_into_both_balls():
                                                  torch.full((1, 6), 0.002)], -1))
 
 
+def test_the_sharpened_map_lies_on_the_balls_and_reaches_their_vertices():
+    """output_map=sharpen: every block on its ball's surface (L1 norm = radius to 1e-6), the
+    signs of u kept, a one-hot u gives the vertex exactly, a dominant coordinate takes most
+    of the budget (the docstring's 94 %), u = 0 gives 0; bad maps are named."""
+    P = PerturbationSet(0.01, 0.02)
+    g = torch.Generator().manual_seed(0)
+    u = torch.rand(64, 36, generator=g) * 2 - 1
+    delta = adversary_delta(u, P, (18,), "sharpen")
+    torch.testing.assert_close(P.norms(delta, (18,)), torch.tensor([[0.01, 0.02]]).expand(64, 2))
+    assert bool((torch.sign(delta) == torch.sign(u)).all())
+    one_hot = torch.zeros(1, 36)
+    one_hot[0, 3], one_hot[0, 18 + 7] = -1.0, 0.4
+    vertex = adversary_delta(one_hot, P, (18,), "sharpen")
+    expect = torch.zeros(1, 36)
+    expect[0, 3], expect[0, 25] = -0.01, 0.02
+    torch.testing.assert_close(vertex, expect)
+    dominant = torch.full((1, 36), 0.5)
+    dominant[0, 0] = 1.0
+    share = adversary_delta(dominant, P, (18,), "sharpen")[0, 0] / 0.01
+    assert 0.93 < float(share) < 0.95
+    assert float(adversary_delta(torch.zeros(1, 36), P, (18,), "sharpen").abs().sum()) == 0.0
+    with pytest.raises(ValueError, match="output_map"):
+        adversary_delta(u, P, (18,), "vertex")
+    with pytest.raises(ValueError, match="sharpness"):
+        AdversaryMDP(None, P, output_map="sharpen", sharpness=0.5)
+
+
 def test_the_adversary_mdp_steps_the_victim_on_the_perturbed_observation():
     """The env's action is u (2d); the simulator receives the victim's action on
     (Delta^m s + Delta^a, g); the reward is the victim's failure (+1 per step off the goal)."""
@@ -124,9 +151,36 @@ def test_adversary_recipe_needs_a_victim(tmp_path):
         recipe("adversary").main([*TINY, "adversary.victim=/no/such.pt", f"logger.out_dir={tmp_path}"])
 
 
-def test_adversary_recipe_refuses_an_unknown_reward(tmp_path):
+def test_adversary_recipe_refuses_an_unknown_reward_or_map(tmp_path):
     from pathlib import Path
     victim = Path(__file__).resolve().parents[1] / "models" / "Reach" / "td3_her_s0.pt"
-    with pytest.raises(ConfigError, match="adversary.reward='fear'"):
-        recipe("adversary").main([*TINY, f"adversary.victim={victim}", "adversary.reward=fear",
-                                  f"logger.out_dir={tmp_path}"])
+    for bad, match in (("adversary.reward=fear", "adversary.reward='fear'"),
+                       ("adversary.output_map=vertex", "adversary.output_map='vertex'"),
+                       ("adversary.sharpness=100", "adversary.sharpness=100")):
+        with pytest.raises(ConfigError, match=match):
+            recipe("adversary").main([*TINY, f"adversary.victim={victim}", bad,
+                                      f"logger.out_dir={tmp_path}"])
+
+
+def test_a_sharpened_adversary_is_tested_with_its_own_map(tmp_path):
+    """The map is part of the adversary: learned:<path> reads it from the checkpoint's config
+    (a released adversary of before the field used "project")."""
+    from pathlib import Path
+    from rgcrl_trl.attacks.config import attack_from_config
+    from rgcrl_trl.checkpointing import load_policy
+    root = Path(__file__).resolve().parents[1]
+    victim = root / "models" / "Reach" / "td3_her_s0.pt"
+    recipe("adversary").main([*TINY, f"adversary.victim={victim}", "adversary.output_map=sharpen",
+                              "adversary.sharpness=4", f"logger.out_dir={tmp_path}",
+                              "logger.exp_name=adv"])
+    actor, _, _ = load_policy(victim)
+    budget = {"delta_m": 0.0015, "delta_a": 0.0015}
+    new = attack_from_config(f"learned:{tmp_path / 'adv' / 'checkpoint.pt'}", actor, budget)
+    old = attack_from_config(
+        f"learned:{root / 'models' / 'adversaries' / 'Reach' / 'x1_failure' / 'td3_her_s0.pt'}",
+        actor, budget)
+    assert (new.output_map, new.sharpness, old.output_map) == ("sharpen", 4.0, "project")
+    td = make_env("Reach", seed=0).reset().expand(4).clone()
+    new(td)
+    torch.testing.assert_close(new.perturbation.norms(new.last_delta, (6,)),
+                               torch.full((4, 2), 0.0015))

@@ -49,14 +49,15 @@ def test_the_adversaries_commands_are_valid_adversary_configs(tmp_path):
     seed and the set's budget and reward."""
     adversaries = script("adversaries")
     recipe = load_recipe("adversary")
-    for name in ("x1_failure", "x4_distance"):
+    for name, output_map in (("x1_failure", "project"), ("x4_distance", "project"),
+                             ("x1_failure_sharpen", "sharpen")):
         m = adversaries.SET.match(name)
         cmd = adversaries.train_command("Push", "rgcrl_s0", m["scale"], m["reward"], 3,
-                                        tmp_path / name / "rgcrl_s0")
+                                        tmp_path / name / "rgcrl_s0", m["map"])
         cfg = recipe.validate_adversary(load_config(recipe.CONFIG, cmd[2:]))
         assert (cfg.env.task, cfg.env.seed, cfg.adversary.budget_scale, cfg.adversary.reward,
-                cfg.collector.epochs, cfg.resume) == ("Push", 0, float(m["scale"]), m["reward"],
-                                                      3, False)
+                cfg.collector.epochs, cfg.resume, cfg.adversary.output_map) == (
+            "Push", 0, float(m["scale"]), m["reward"], 3, False, output_map)
     assert adversaries.SET.match("x2_fear") is None
 
 

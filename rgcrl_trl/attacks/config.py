@@ -71,11 +71,12 @@ def attack_from_config(name: str, policy, attack_cfg, *, scale: float = 1.0,
     if not (scale >= 0 and scale != float("inf")):
         raise ValueError(f"budget scale must be a finite number >= 0, got {scale!r}")
     if str(name).startswith(LEARNED_PREFIX):        # recipes/adversary.py's policy
-        from .learned import LearnedAttack, load_adversary
+        from .learned import LearnedAttack, adversary_map, load_adversary
 
         budget = scaled_budget(attack_cfg, scale)
-        adversary, _ = load_adversary(name[len(LEARNED_PREFIX):])
+        adversary, adv_cfg = load_adversary(name[len(LEARNED_PREFIX):])
         return LearnedAttack(policy, adversary, budget["delta_m"], budget["delta_a"], seed=seed,
+                             **adversary_map(adv_cfg),
                              **({} if out_key is None else {"out_keys": [out_key]}))
     cfg = scaled_budget(attack_cfg, scale)
     budget = {"delta_m": cfg["delta_m"], "delta_a": cfg["delta_a"]}

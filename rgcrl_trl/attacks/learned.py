@@ -35,10 +35,12 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from .base import DeltaAttack
 from .perturbation import PerturbationSet
 
-__all__ = ["ADVERSARY_REWARDS", "AdversaryMDP", "AdversaryReward", "LearnedAttack",
+__all__ = ["ADVERSARY_REWARDS", "OUTPUT_MAPS", "AdversaryMDP", "AdversaryReward", "LearnedAttack",
            "adversary_delta", "load_adversary"]
 
 ADVERSARY_REWARDS = ("failure", "distance")
+#: how the adversary's output becomes a perturbation (:func:`adversary_delta`)
+OUTPUT_MAPS = ("project", "sharpen")
 
 
 class AdversaryReward(torch.nn.Module):
@@ -64,11 +66,28 @@ class AdversaryReward(torch.nn.Module):
                 / self.victim_reward.distance_threshold)
 
 
-def adversary_delta(u: torch.Tensor, perturbation: PerturbationSet, dims) -> torch.Tensor:
-    """``Delta - Delta_bar`` of an adversary output ``u in [-1, 1]^(2d)``: every ball's
-    block scaled by its radius, then projected onto the ball (always feasible)."""
+def adversary_delta(u: torch.Tensor, perturbation: PerturbationSet, dims,
+                    output_map: str = "project", sharpness: float = 8.0) -> torch.Tensor:
+    """``Delta - Delta_bar`` of an adversary output ``u in [-1, 1]^(2d)``, always feasible.
+
+    * ``"project"``: every ball's block scaled by its radius, then projected onto the ball.
+      A vertex (the maximiser of a locally linear ``f``) needs ``u`` to be exactly one-hot,
+      so a TD3 adversary with exploration noise mostly plays diffuse perturbations.
+    * ``"sharpen"``: on the ball's surface, the radius shared out in proportion to
+      ``|u_i|^p`` (``p = sharpness``), with the signs of ``u``: one coordinate a little
+      larger than the others takes most of the budget (``p = 8``: ``u = (1, 0.5, ..., 0.5)``
+      puts 94 % of a Push ball on the first coordinate), so vertices are easy to reach; the
+      map is smooth away from ``u = 0`` (``u = 0`` maps to 0).
+    """
+    if output_map not in OUTPUT_MAPS:
+        raise ValueError(f"output_map must be one of {OUTPUT_MAPS}, got {output_map!r}")
     radius = perturbation.radius_vector(dims, device=u.device, dtype=u.dtype)
-    return perturbation.project(u * radius, dims)
+    if output_map == "project":
+        return perturbation.project(u * radius, dims)
+    w = u.abs().pow(sharpness)
+    share = w / perturbation.block_expand(perturbation.block_sum(w, dims), dims).clamp_min(
+        torch.finfo(u.dtype).tiny)
+    return share * radius * torch.sign(u)
 
 
 class AdversaryMDP(Transform):
@@ -81,14 +100,18 @@ class AdversaryMDP(Transform):
         obs_key: the observation the adversary perturbs (default ``"observation"``).
         reward_fn: an :class:`AdversaryReward`; default ``None``: the negated env reward
             (the ``"failure"`` reward of a panda-gym task).
+        output_map, sharpness: how ``u`` becomes ``Delta`` (:func:`adversary_delta`).
 
     The transformed env's ``action`` is the adversary's ``u`` (``Bounded(-1, 1)`` of size
     ``2 * d``). ``victim=None`` builds the specs only (to load a trained adversary).
     """
 
     def __init__(self, victim, perturbation: PerturbationSet, *, obs_key: NestedKey = "observation",
-                 reward_fn: AdversaryReward | None = None):
+                 reward_fn: AdversaryReward | None = None, output_map: str = "project",
+                 sharpness: float = 8.0):
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=["action"], out_keys_inv=["action"])
+        _check_map(output_map, sharpness)
+        self.output_map, self.sharpness = output_map, float(sharpness)
         self.__dict__["victim"] = victim          # frozen; not a submodule (no parameters here)
         self.perturbation = perturbation
         self.obs_key = obs_key
@@ -116,7 +139,8 @@ class AdversaryMDP(Transform):
         u = tensordict.get("action")
         obs = tensordict.get(self.obs_key)
         dims = self._dims(obs)
-        delta = adversary_delta(u.clamp(-1, 1), self.perturbation, dims)
+        delta = adversary_delta(u.clamp(-1, 1), self.perturbation, dims, self.output_map,
+                                self.sharpness)
         perturbed = self.perturbation.apply({self.obs_key: obs}, delta, dims)[self.obs_key]
         victim_in = tensordict.select(*self.victim.in_keys, strict=False).clone(False)
         victim_in.set(self.obs_key, perturbed)
@@ -148,11 +172,15 @@ class LearnedAttack(DeltaAttack):
         adversary: the adversary's actor (reads the clean observation and the goal, writes
             ``action`` = ``u``).
         delta_m, delta_a / perturbation, keys: as :class:`DeltaAttack` (one key only).
+        output_map, sharpness: the map the adversary was trained with (its config's
+            ``adversary.output_map``; :func:`adversary_delta`).
     """
 
-    def __init__(self, policy, adversary, delta_m: float = 0.05, delta_a: float = 0.01,
-                 **kwargs):
+    def __init__(self, policy, adversary, delta_m: float = 0.05, delta_a: float = 0.01, *,
+                 output_map: str = "project", sharpness: float = 8.0, **kwargs):
         super().__init__(policy, delta_m, delta_a, **kwargs)
+        _check_map(output_map, sharpness)
+        self.output_map, self.sharpness = output_map, float(sharpness)
         if len(self.perturbation.keys) != 1:
             raise ValueError("LearnedAttack perturbs one observation key")
         self.__dict__["adversary"] = adversary
@@ -163,7 +191,23 @@ class LearnedAttack(DeltaAttack):
         td.set(key, obs[key])
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             u = self.adversary(td).get("action")
-        return adversary_delta(u.clamp(-1, 1), self.perturbation, dims)
+        return adversary_delta(u.clamp(-1, 1), self.perturbation, dims, self.output_map,
+                               self.sharpness)
+
+
+def _check_map(output_map: str, sharpness: float) -> None:
+    if output_map not in OUTPUT_MAPS:
+        raise ValueError(f"output_map must be one of {OUTPUT_MAPS}, got {output_map!r}")
+    if not (isinstance(sharpness, (int, float)) and 1 <= sharpness <= 64):
+        raise ValueError(f"sharpness must be a number in [1, 64], got {sharpness!r}")
+
+
+def adversary_map(cfg) -> dict:
+    """``{"output_map", "sharpness"}`` of an adversary config (checkpoints saved before the
+    field existed used ``"project"``)."""
+    adv = cfg["adversary"]
+    return {"output_map": adv.get("output_map", "project"),
+            "sharpness": float(adv.get("sharpness", 8.0))}
 
 
 def load_adversary(path):
@@ -181,6 +225,6 @@ def load_adversary(path):
     scale = float(cfg["adversary"]["budget_scale"])
     P = PerturbationSet(cfg["attack"]["delta_m"] * scale, cfg["attack"]["delta_a"] * scale)
     env = TransformedEnv(make_env(cfg["env"]["task"], max_episode_steps=cfg["env"]["episode_steps"]),
-                         AdversaryMDP(None, P))
+                         AdversaryMDP(None, P, **adversary_map(cfg)))
     actor, _, cfg = load_policy(path, env)
     return actor, cfg
