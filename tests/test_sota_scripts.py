@@ -87,3 +87,20 @@ def test_breakdown_pools_each_multiple_over_seeds_and_draws_the_figure(tmp_path)
     for bad in ("1,-2", "x"):
         with pytest.raises(SystemExit):
             breakdown.main(["--scales", bad, "--dry-run"])
+
+
+def test_goal_shift_measures_f_on_the_same_states_under_three_goals():
+    """sota-check/goal_shift.py: one episode of a released policy, f on its 50 states with
+    the desired, a future-achieved and the final achieved goal; the last two coincide at the
+    episode's last state (same goal there)."""
+    import pytest
+
+    shift = script("goal_shift")
+    out = shift.goal_shift(str(ROOT / "models" / "Reach" / "td3_her_s0.pt"), episodes=1,
+                           env_seed=7)
+    assert list(out) == ["desired goal", "HER future goal", "final achieved goal"]
+    for f in out.values():
+        assert f.shape == (50,) and bool((f >= 0).all()) and bool(f.isfinite().all())
+    assert abs(float(out["HER future goal"][-1] - out["final achieved goal"][-1])) < 1e-6
+    with pytest.raises(SystemExit):
+        shift.main(["x.pt", "--episodes", "0"])
