@@ -42,6 +42,19 @@ def models(task: str, root: Path = ROOT / "models") -> list[tuple[str, int, Path
     return out
 
 
+def select(task: str, methods: str | None, seeds: str | None) -> list[tuple[str, int, Path]]:
+    """:func:`models` of ``task`` restricted to comma-separated ``methods`` and ``seeds``
+    (``None``: all)."""
+    found = models(task)
+    if methods:
+        keep = set(methods.split(","))
+        found = [m for m in found if m[0] in keep]
+    if seeds:
+        keep_seeds = {int(x) for x in seeds.split(",")}
+        found = [m for m in found if m[1] in keep_seeds]
+    return found
+
+
 def command(path: Path, seed: int, attack: str, episodes: int, json_out: Path,
             scale: float = 1.0) -> list[str]:
     return [sys.executable, "-m", "rgcrl_trl.evaluate", str(path), "--attack", attack,
@@ -101,13 +114,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     attacks = [a for a in args.attacks.split(",") if a]
     out = Path(args.out) / args.task
-    found = models(args.task)
-    if args.methods:
-        keep = set(args.methods.split(","))
-        found = [m for m in found if m[0] in keep]
-    if args.seeds:
-        seeds = {int(x) for x in args.seeds.split(",")}
-        found = [m for m in found if m[1] in seeds]
+    found = select(args.task, args.methods, args.seeds)
     if not found:
         p.error(f"no released policy under models/{args.task}/"
                 + (f" for the methods {args.methods}" if args.methods else ""))

@@ -29,7 +29,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "sota-check"))
-from audit import models  # noqa: E402  (the released policies of a task)
+from audit import select  # noqa: E402  (the released policies of a task)
 
 
 def command(path: Path, seed: int, attack: str, scales: list[float], episodes: int,
@@ -87,13 +87,7 @@ def main(argv=None) -> int:
         p.error(f"--scales must be comma-separated numbers, got {args.scales!r}")
     if not scales or any(not (s > 0) for s in scales):
         p.error(f"--scales must be numbers > 0, got {args.scales!r}")
-    found = models(args.task)
-    if args.methods:
-        keep = set(args.methods.split(","))
-        found = [m for m in found if m[0] in keep]
-    if args.seeds:
-        keep_seeds = {int(x) for x in args.seeds.split(",")}
-        found = [m for m in found if m[1] in keep_seeds]
+    found = select(args.task, args.methods, args.seeds)
     if not found:
         p.error(f"no released policy under models/{args.task}/ matches")
     out = Path(args.out).resolve() / args.task / args.attack
