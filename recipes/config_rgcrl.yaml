@@ -12,5 +12,7 @@ rgcac:
   lambda_init: 1.0         # paper: not given (SAC's alpha_init)
   lambda_min: 1.0e-4       # clamp of lambda (log-parameterised, like SAC's alpha)
   lambda_max: 1.0e+4
+  robust_goals: all        # where f is averaged (Eq. 25-26): all = the whole HER batch (paper, Eq. 10-11) | desired =
+                           # only transitions that kept their own goal (experimental; docs/RESULTS.md, Push finding)
   train_attack: mixed      # the loss-side attack RGCRL trains against, any attack of the zoo built from the
                            # `attack` section (paper: mixed, Eq. 3; e.g. random = uniform noise of the same budget, an ablation)

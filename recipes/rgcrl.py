@@ -39,7 +39,8 @@ def main(overrides=None):
     # 3. loss: TD3 critics (Eq. 13-18) + robust actor (Eq. 24-25) + dual variable (Eq. 26)
     loss = RGCACLoss(actor, critic, **td3_loss_kwargs(cfg, env), beta=cfg.rgcac.beta,
                      lambda_init=cfg.rgcac.lambda_init, lambda_min=cfg.rgcac.lambda_min,
-                     lambda_max=cfg.rgcac.lambda_max)
+                     lambda_max=cfg.rgcac.lambda_max,
+                     robust_goals=cfg.rgcac.get("robust_goals", "all"))
     loss.make_value_estimator(gamma=cfg.optim.gamma)
     target_update = SoftUpdate(loss, tau=cfg.optim.tau)
 

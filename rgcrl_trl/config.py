@@ -143,6 +143,9 @@ def validate_rgcrl(cfg: DictConfig) -> DictConfig:
     _check(0 < cfg.rgcac.lambda_min <= cfg.rgcac.lambda_init <= cfg.rgcac.lambda_max,
            "rgcac.lambda_init", cfg.rgcac.lambda_init,
            "need 0 < rgcac.lambda_min <= rgcac.lambda_init <= rgcac.lambda_max")
+    from rgcrl_trl.objectives.rgcac import ROBUST_GOALS
+    _check(cfg.rgcac.get("robust_goals", "all") in ROBUST_GOALS, "rgcac.robust_goals",
+           cfg.rgcac.get("robust_goals", "all"), f"must be one of {list(ROBUST_GOALS)}")
     return cfg
 
 
@@ -156,12 +159,17 @@ def validate_attack(section: DictConfig, name: str = "attack") -> DictConfig:
     for field in ("whitebox_steps", "blackbox_iterations"):
         v = section[field]
         _check(isinstance(v, int) and v >= 1, f"{name}.{field}", v, "must be an int >= 1")
-    _check(section.step_rule in ("frank_wolfe", "normalized", "paper"), f"{name}.step_rule",
-           section.step_rule, "must be 'frank_wolfe', 'normalized' or 'paper'")
+    _check(section.step_rule in ("frank_wolfe", "jacobian", "normalized", "paper"),
+           f"{name}.step_rule", section.step_rule,
+           "must be 'frank_wolfe', 'jacobian', 'normalized' or 'paper'")
     if "whitebox_restarts" in section:
         v = section.whitebox_restarts
         _check(isinstance(v, int) and not isinstance(v, bool) and v >= 1,
                f"{name}.whitebox_restarts", v, "must be an int >= 1")
+    if "whitebox_candidates" in section:
+        v = section.whitebox_candidates
+        _check(isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+               f"{name}.whitebox_candidates", v, "must be an int >= 1")
     if "blackbox_candidates" in section:
         v = section.blackbox_candidates
         _check(isinstance(v, int) and not isinstance(v, bool) and v >= 1,

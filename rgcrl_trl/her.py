@@ -66,6 +66,9 @@ class HERTransform(Transform):
         strategy: ``"future"`` (default), ``"final"`` or ``"episode"``.
         achieved_goal_key, desired_goal_key, reward_key, success_key, done_key: tensordict
             keys (the ``next`` entries are derived: ``("next", key)``).
+        relabelled_key: where each sampled transition's relabel flag is written (bool
+            ``[B]``, True for a hindsight goal; ``"relabelled"``); RGCAC's
+            ``robust_goals="desired"`` reads it.
         generator: optional ``torch.Generator`` for the draws (else torch's global RNG).
     """
 
@@ -81,6 +84,7 @@ class HERTransform(Transform):
         reward_key: NestedKey = "reward",
         success_key: NestedKey = "is_success",
         done_key: NestedKey = "done",
+        relabelled_key: NestedKey = "relabelled",
         generator: torch.Generator | None = None,
     ):
         super().__init__(in_keys=[], out_keys=[])
@@ -97,6 +101,7 @@ class HERTransform(Transform):
         self.generator = generator
         nxt = lambda k: ("next", *((k,) if isinstance(k, str) else k))  # noqa: E731
         self.desired_goal_key = desired_goal_key
+        self.relabelled_key = relabelled_key
         self.next_desired_goal_key = nxt(desired_goal_key)
         self.next_achieved_goal_key = nxt(achieved_goal_key)
         self.next_reward_key = nxt(reward_key)
@@ -164,6 +169,7 @@ class HERTransform(Transform):
     def _relabel(self, out: TensorDictBase, future_ag: torch.Tensor,
                  relabel: torch.Tensor) -> TensorDictBase:
         goal = torch.where(relabel.unsqueeze(-1), future_ag, out.get(self.desired_goal_key))
+        out.set(self.relabelled_key, relabel)
         out.set(self.desired_goal_key, goal)
         out.set(self.next_desired_goal_key, goal)
         achieved = out.get(self.next_achieved_goal_key)

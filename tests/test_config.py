@@ -41,3 +41,18 @@ def test_unknown_key_lists_valid_keys():
         load_config(CFG, ["collector.learnin_steps=3"])
     with pytest.raises(ConfigError, match="key=value"):
         load_config(CFG, ["epochs"])
+
+
+@pytest.mark.parametrize("override, field", [
+    (["rgcac.robust_goals=relabelled"], "rgcac.robust_goals"),
+    (["attack.step_rule=newton"], "attack.step_rule"),
+    (["attack.whitebox_candidates=0"], "attack.whitebox_candidates"),
+])
+def test_bad_rgcrl_values_name_the_field(override, field):
+    from rgcrl_trl.config import validate_rgcrl
+    cfg_path = CFG.with_name("config_rgcrl.yaml")
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        validate_rgcrl(load_config(cfg_path, override))
+    ok = {"rgcac.robust_goals": "desired", "attack.step_rule": "jacobian",
+          "attack.whitebox_candidates": "4"}[field]
+    validate_rgcrl(load_config(cfg_path, [f"{field}={ok}"]))

@@ -93,6 +93,9 @@ def test_relabel_ratio():
     assert (s0["desired_goal"][:, 0] == ORIGINAL).all()
     s1 = filled(4, capacity=8, ratio=1.0, batch=2000).sample()
     assert (s1["desired_goal"][:, 0] != ORIGINAL).all()
+    # the "relabelled" flag says which goals are hindsight goals (RGCAC robust_goals=desired)
+    assert torch.equal(s["relabelled"], s["desired_goal"][:, 0] != ORIGINAL)
+    assert not s0["relabelled"].any() and s1["relabelled"].all()
 
 
 def test_time_steps_uniform():

@@ -49,6 +49,18 @@ def test_recipe_runs_and_writes_artifacts(recipe, tmp_path):
 
 
 @pytest.mark.slow
+def test_rgcrl_recipe_trains_with_the_robustness_term_on_desired_goals(tmp_path):
+    """rgcac.robust_goals=desired end to end: the HER batches carry the flag, the loss-side
+    attack and f run on the un-relabelled rows, and the run reports a finite f."""
+    load_recipe("rgcrl").main([*TINY, f"logger.out_dir={tmp_path}", "logger.backend=csv",
+                               "logger.exp_name=run", "rgcac.robust_goals=desired"])
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["config"]["rgcac"]["robust_goals"] == "desired"
+    f = summary["curve"][-1]["train/f_mean"]
+    assert 0 < f < float("inf")
+
+
+@pytest.mark.slow
 def test_sac_recipe_runs_and_its_stochastic_actor_reloads(tmp_path):
     """sac_her's actor is a ProbabilisticActor: load_policy (deterministic actor) does not
     apply; the checkpoint rebuilds it with make_sac_actor."""

@@ -169,3 +169,63 @@ def test_bad_arguments(env):
         RGCACLoss(actor, critic, action_spec=env.full_action_spec["action"], beta=-0.1)
     with pytest.raises(ValueError, match="lambda"):
         RGCACLoss(actor, critic, action_spec=env.full_action_spec["action"], lambda_init=0.0)
+    with pytest.raises(ValueError, match="robust_goals"):
+        RGCACLoss(actor, critic, action_spec=env.full_action_spec["action"],
+                  robust_goals="relabelled")
+
+
+def test_robust_goals_desired_averages_f_over_the_unrelabelled_samples_only(env):
+    """robust_goals="desired": the actor loss is -mean Q~ + lambda * mean of f over the
+    samples whose goal was not relabelled, the dual step reads that same mean, and a batch
+    without the HER flag is refused by name; "all" ignores the flag."""
+    td = batch(env)
+    td["relabelled"] = torch.arange(B) % 4 != 0                      # a quarter kept their goal
+    every = make_loss(env)
+    desired = make_loss(env, robust_goals="desired")
+    _, f = every.policy_divergence(td)
+    loss_all, meta_all = every.actor_loss(td)
+    loss_des, meta_des = desired.actor_loss(td)
+    torch.testing.assert_close(meta_des["f"], f.detach()[~td["relabelled"]])
+    lam = every.lambda_
+    q = meta_all["state_action_value_actor"].mean(0)
+    torch.testing.assert_close(loss_all, (-q + lam * f).mean())
+    torch.testing.assert_close(loss_des, -q.mean() + lam * f[~td["relabelled"]].mean())
+    l_des, m_des = desired.lambda_loss(td)
+    torch.testing.assert_close(m_des["f_mean"], f.detach()[~td["relabelled"]].mean())
+    td["relabelled"] = torch.ones(B, dtype=torch.bool)               # nothing kept: no dual step
+    l_none, _ = desired.lambda_loss(td)
+    assert float(l_none) == 0.0
+    del td["relabelled"]
+    with pytest.raises(KeyError, match="relabelled"):
+        desired.actor_loss(td)
+    every.actor_loss(td)
+
+
+def test_stepper_attacks_only_the_unrelabelled_rows_with_robust_goals_desired(env):
+    """The loss-side attack sees the rows f is read on; the other rows get s~ = s."""
+    loss = make_loss(env, robust_goals="desired")
+    seen = []
+
+    def attack(td):
+        seen.append(td.shape[0])
+        td.set("observation_perturbed", td.get("observation") + 1.0)
+        return td
+    opt = lambda params: torch.optim.Adam(params, lr=1e-3)  # noqa: E731
+    stepper = RGCACOptimizationStepper(opt(loss.actor_network_params.values(True, True)),
+                                       opt(loss.qvalue_network_params.values(True, True)),
+                                       opt([loss.log_lambda]), attack=attack,
+                                       policy_update_delay=1)
+
+    class _T:
+        loss_module, clip_norm, clip_grad_norm = loss, None, True
+
+        @staticmethod
+        def compute_loss(td, method):
+            return getattr(loss, method)(td)
+    td = batch(env)
+    kept = torch.arange(B) % 4 == 0
+    td["relabelled"] = ~kept
+    stepper.step(_T, td)
+    assert seen == [int(kept.sum())]
+    torch.testing.assert_close(td["observation_perturbed"][kept], td["observation"][kept] + 1.0)
+    torch.testing.assert_close(td["observation_perturbed"][~kept], td["observation"][~kept])

@@ -16,6 +16,15 @@ Equations, one line each in the methods below:
   f exceeds beta and falls otherwise, at a rate set in log space, and it never goes negative.
   ``log_lambda`` is clamped to ``[log(lambda_min), log(lambda_max)]``.
 
+Where the robustness term is taken (``robust_goals``): ``"all"`` [default, the paper: the
+perturbed policy trajectories carry the hindsight goals, Eq. 10-11] averages ``f`` over the
+whole HER batch; ``"desired"`` over the transitions that kept their episode's own goal
+(the HER buffer's ``relabelled`` flag is False), in the ``-lambda f`` term and in the dual
+step alike, and the loss-side attack runs on those rows only. Reason: on Push most
+relabelled goals are already achieved where they are paired, f is small there, and a bound
+on the batch mean does not carry over to the test's goals (``docs/RESULTS.md``,
+``sota-check/goal_shift.py``). Experimental: not yet trained on Push.
+
 The perturbed observation ``s~`` is read from the batch (key ``perturbed_observation``,
 written by a loss-side attack from :mod:`rgcrl_trl.attacks` on the HER-relabelled batch, so
 the perturbed policy trajectories use hindsight goals, Eq. 10-11). The loss does not run the
@@ -50,6 +59,9 @@ from rgcrl_trl.steppers import clip_gradients
 
 from .td3 import GoalConditionedTD3Loss
 
+#: where the robustness term and the dual step average f (module docstring)
+ROBUST_GOALS = ("all", "desired")
+
 
 class RGCACLoss(GoalConditionedTD3Loss):
     """TD3's twin critics + the robust actor objective and its dual variable (module doc).
@@ -60,6 +72,8 @@ class RGCACLoss(GoalConditionedTD3Loss):
         beta: upper bound of E[f] (Eq. 12; Table I: 0.1).
         lambda_init: initial dual variable (paper: not given; 1.0 like SAC's alpha).
         lambda_min, lambda_max: clamp of lambda.
+        robust_goals: ``"all"`` (default) or ``"desired"``: the samples f is averaged over
+            (module docstring).
     """
 
     @dataclass
@@ -70,10 +84,13 @@ class RGCACLoss(GoalConditionedTD3Loss):
             observation (NestedKey): the clean observation read by the actor. "observation".
             perturbed_observation (NestedKey): the attacked observation s~ written by the
                 loss-side attack. "observation_perturbed".
+            relabelled (NestedKey): the HER buffer's per-sample hindsight flag, read with
+                ``robust_goals="desired"``. "relabelled".
         """
 
         observation: NestedKey = "observation"
         perturbed_observation: NestedKey = "observation_perturbed"
+        relabelled: NestedKey = "relabelled"
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_actor", "loss_qvalue", "loss_lambda", "lambda", "f_mean",
@@ -81,15 +98,18 @@ class RGCACLoss(GoalConditionedTD3Loss):
 
     def __init__(self, actor_network, qvalue_network, *, beta: float = 0.1,
                  lambda_init: float = 1.0, lambda_min: float = 1e-4, lambda_max: float = 1e4,
-                 loss_function: str = "l2", **td3_kwargs):
+                 robust_goals: str = "all", loss_function: str = "l2", **td3_kwargs):
         if not (isinstance(beta, (int, float)) and beta >= 0 and math.isfinite(beta)):
             raise ValueError(f"beta must be a finite number >= 0, got {beta!r}")
         if not (0 < lambda_min <= lambda_init <= lambda_max):
             raise ValueError(
                 f"need 0 < lambda_min <= lambda_init <= lambda_max, got "
                 f"{lambda_min!r}, {lambda_init!r}, {lambda_max!r}")
+        if robust_goals not in ROBUST_GOALS:
+            raise ValueError(f"robust_goals must be one of {ROBUST_GOALS}, got {robust_goals!r}")
         super().__init__(actor_network, qvalue_network, loss_function=loss_function,
                          **td3_kwargs)
+        self.robust_goals = robust_goals
         if self.tensor_keys.observation != self.obs_key:
             raise ValueError(f"RGCACLoss: the observation key {self.tensor_keys.observation!r} "
                              f"is not the actor's first in_key {self.obs_key!r}")
@@ -124,6 +144,17 @@ class RGCACLoss(GoalConditionedTD3Loss):
         action, action_perturbed = both.chunk(2)
         return action, action_divergence(action, action_perturbed)                # Eq. 4
 
+    def robust_mask(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """``[B]`` bool of the samples f is averaged over, or ``None`` for all of them."""
+        if self.robust_goals == "all":
+            return None
+        key = self.tensor_keys.relabelled
+        relabelled = tensordict.get(key, None)
+        if relabelled is None:
+            raise KeyError(f"RGCACLoss(robust_goals='desired'): the batch has no {key!r} flag; "
+                           f"sample it from rgcrl_trl.her's HER buffer (HERTransform writes it)")
+        return ~relabelled.reshape(tensordict.shape)
+
     def _inputs(self, tensordict: TensorDictBase):
         """Normalised ``(s, s~, g)`` of the batch."""
         obs, goal = self.normalize(tensordict.get(self.obs_key), tensordict.get(self.goal_key))
@@ -141,11 +172,20 @@ class RGCACLoss(GoalConditionedTD3Loss):
         action, f = self._divergence(obs, obs_perturbed, goal)                  # Eq. 4
         q = self.q_values(obs, goal, action, detach=True)                       # [Z, B]
         q_avg = q.mean(0)                                                       # Eq. 24
-        loss_actor = self._reduce(-q_avg + self.lambda_ * f, tensordict)       # -J_a, Eq. 25
-        return loss_actor, {"f": f.detach(), "state_action_value_actor": q.detach()}
+        mask = self.robust_mask(tensordict)
+        if mask is None:
+            f_robust, f_seen = f, f
+        else:   # the mean of f * weight over the batch is the mean of f over the mask
+            weight = mask.to(f.dtype) / mask.to(f.dtype).mean().clamp_min(1.0 / f.numel())
+            f_robust, f_seen = f * weight, f[mask]
+        loss_actor = self._reduce(-q_avg + self.lambda_ * f_robust, tensordict)  # -J_a, Eq. 25
+        return loss_actor, {"f": f_seen.detach(), "state_action_value_actor": q.detach()}
 
     def lambda_loss_from_f(self, f: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        """Eq. 26 as ``log_lambda * (beta - mean f)`` with ``f`` detached."""
+        """Eq. 26 as ``log_lambda * (beta - mean f)`` with ``f`` detached (no sample of f: no
+        dual step)."""
+        if f.numel() == 0:
+            f = torch.full((1,), self.beta, device=self.log_lambda.device)
         f_mean = f.detach().mean()
         loss_lambda = self.log_lambda * (self.beta - f_mean)    # Eq. 26 (log-parameterised)
         return loss_lambda, {"f_mean": f_mean}
@@ -154,7 +194,8 @@ class RGCACLoss(GoalConditionedTD3Loss):
         """Eq. 26 on the batch's f (computed without gradient)."""
         with torch.no_grad():
             _, f = self.policy_divergence(tensordict)
-        return self.lambda_loss_from_f(f)
+        mask = self.robust_mask(tensordict)
+        return self.lambda_loss_from_f(f if mask is None else f[mask])
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -206,6 +247,19 @@ class RGCACOptimizationStepper(TD3OptimizationStepper):
         super().load_state_dict(state_dict)
         self.optimizer_lambda.load_state_dict(state_dict["optimizer_lambda"])
 
+    def _attack(self, loss: RGCACLoss, batch: TensorDictBase) -> TensorDictBase:
+        """The loss-side attack on the rows whose f the loss reads (all of them, or with
+        ``robust_goals="desired"`` those of un-relabelled goals; the others keep s~ = s)."""
+        mask = loss.robust_mask(batch)
+        if mask is None:
+            return self.attack(batch)
+        key = loss.tensor_keys.perturbed_observation
+        perturbed = batch.get(loss.tensor_keys.observation).clone()
+        if bool(mask.any()):
+            perturbed[mask] = self.attack(batch[mask]).get(key)
+        batch.set(key, perturbed)
+        return batch
+
     def _descend(self, trainer, loss: torch.Tensor, optimizer, clip: bool = True) -> None:
         loss.backward()
         if clip and trainer.clip_norm is not None:
@@ -218,7 +272,7 @@ class RGCACOptimizationStepper(TD3OptimizationStepper):
         self._update_counter += 1
         update_actor = self._update_counter % self.policy_update_delay == 0
         if update_actor and self.attack is not None:
-            sub_batch = self.attack(sub_batch)                          # Eq. 3, 11: s~
+            sub_batch = self._attack(loss, sub_batch)                   # Eq. 3, 11: s~
         q_loss, q_meta = trainer.compute_loss(sub_batch, method="value_loss")   # Eq. 14
         self._descend(trainer, q_loss, self.optimizer_critic)
         if update_actor:
