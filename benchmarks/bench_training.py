@@ -371,7 +371,7 @@ def attack_times(task: str, repeats: int, update_ms: float | None) -> list[dict]
 
 
 # --------------------------------------------------------------------------- loops
-def recipe_loop(name: str, task: str, episodes: int, tmp: str) -> dict:
+def recipe_loop(name: str, task: str, episodes: int, tmp: str, extra=()) -> dict:
     """Steady-state rate of a recipe: wall and CPU time from the end of its first episode to
     the end of its last one (setup, first episode and evaluation excluded), read at
     ``EpochEvaluation``'s per-episode call."""
@@ -381,7 +381,7 @@ def recipe_loop(name: str, task: str, episodes: int, tmp: str) -> dict:
     args = [f"env.task={task}", "collector.epochs=1", f"collector.episodes_per_epoch={episodes}",
             "eval.episodes=1", "eval.final_episodes=1", "eval.attacked=false",
             "logger.backend=none", "logger.progress_bar=false", f"logger.out_dir={tmp}",
-            f"logger.exp_name={name}_{task}", f"threads={torch.get_num_threads()}"]
+            f"logger.exp_name={name}_{task}", f"threads={torch.get_num_threads()}", *extra]
     marks, call = [], EpochEvaluation.__call__
 
     def marked(self, batch):
@@ -425,9 +425,14 @@ def sb3_loop(task: str, episodes: int, warmup_episodes: int = 2) -> dict:
     return {"steps_per_s": steps / wall, "cpu_s_per_step": cpu / steps, "wall_s": wall}
 
 
-def loops(task: str, episodes: int) -> list[dict]:
+def loops(task: str, episodes: int, rgcrl_variants=()) -> list[dict]:
+    """SB3, TD3-HER and RGCRL loops, plus one RGCRL loop per entry of ``rgcrl_variants``
+    (a string of space-separated config overrides, e.g. ``"rgcac.robust_goals=desired"``)."""
     runs = [("TD3-HER (recipe)", lambda tmp: recipe_loop("td3_her", task, episodes, tmp)),
             ("RGCRL (recipe)", lambda tmp: recipe_loop("rgcrl", task, episodes, tmp))]
+    for v in rgcrl_variants:
+        runs.append((f"RGCRL, {v}", lambda tmp, v=v: recipe_loop("rgcrl", task, episodes, tmp,
+                                                                  v.split())))
     try:
         import stable_baselines3  # noqa: F401
         runs.insert(0, ("SB3 TD3 + HerReplayBuffer", lambda tmp: sb3_loop(task, episodes)))
@@ -496,6 +501,9 @@ def main(argv=None):
     p.add_argument("--task", default="PickAndPlace", help="task of the loops and attacks")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", help="also write every row to this file")
+    p.add_argument("--rgcrl-variant", action="append", default=[],
+                   help="loops: one more RGCRL loop with these space-separated overrides "
+                        "(repeatable), e.g. 'rgcac.robust_goals=desired'")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     short = args.short
@@ -555,7 +563,8 @@ def main(argv=None):
             [[r["task"], r["attack"], r["ms"], r["x_policy_fwd"], r["x_td3_update"], r["mean_f"]]
              for r in rows]))
     if "loops" in args.only:
-        rows = res["loops"] = loops(args.task, 10 if short else 24)  # episodes of 50 steps per loop
+        rows = res["loops"] = loops(args.task, 10 if short else 24,   # 50-step episodes per loop
+                                    args.rgcrl_variant)
         tables.append(md_table(
             f"Training loops, {args.task}, L = 50 learning steps per 50-step episode, batch 256",
             ["loop", "CPU ms / env step", "x SB3 speed (CPU)", "x TD3-HER time (CPU)",
