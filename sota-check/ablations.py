@@ -18,7 +18,12 @@ Variants (``VARIANTS``):
 * ``fixed_lambda0.1`` / ``1`` / ``10``: no dual step (``rgcac.lr_lambda=0``), lambda fixed at
   that value: a plain robustness regulariser, as SA-style training;
 * ``beta0.005`` / ``beta0.05``: the constraint's bound (0.015 is the default);
-* ``random_noise``: trained against uniform noise of the same budget instead of an attack.
+* ``random_noise``: trained against uniform noise of the same budget instead of an attack;
+* ``robust_goals_desired``: the robustness term and the dual step on the transitions that
+  kept their own goal only (``rgcac.robust_goals=desired``; added in session 8, after the
+  first nine variants were started).
+
+``--task Push --epochs 200`` runs the same variants on Push (the Table I epochs there).
 """
 from __future__ import annotations
 
@@ -40,13 +45,16 @@ VARIANTS = {
     "beta0.005": ["rgcac.beta=0.005"],
     "beta0.05": ["rgcac.beta=0.05"],
     "random_noise": ["rgcac.train_attack=random"],
+    "robust_goals_desired": ["rgcac.robust_goals=desired"],
 }
 
 
-def sweep_command(variant: str, seeds: str, out: Path, report: Path) -> list[str]:
-    return [sys.executable, "-m", "rgcrl_trl.sweep", "--methods", "rgcrl", "--tasks", "Reach",
+def sweep_command(variant: str, seeds: str, out: Path, report: Path, task: str = "Reach",
+                  epochs: int | None = None) -> list[str]:
+    return [sys.executable, "-m", "rgcrl_trl.sweep", "--methods", "rgcrl", "--tasks", task,
             "--seeds", seeds, "--out", str(out / variant), "--episodes", "100",
-            "--budget-scales", "1", "--report-dir", str(report / variant), *VARIANTS[variant]]
+            "--budget-scales", "1", "--report-dir", str(report / variant), *VARIANTS[variant],
+            *([f"collector.epochs={epochs}"] if epochs else [])]
 
 
 def summary(variants, report: Path) -> str:
@@ -69,6 +77,9 @@ def summary(variants, report: Path) -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--task", default="Reach")
+    parser.add_argument("--epochs", type=int, default=None,
+                        help="collector.epochs (default: the recipe's, 10)")
     parser.add_argument("--only", default=",".join(VARIANTS), help="comma-separated variants")
     parser.add_argument("--out", default="runs/ablations")
     parser.add_argument("--report-dir", default="docs/ablations")
@@ -81,7 +92,7 @@ def main(argv=None) -> int:
         parser.error(f"unknown variants {unknown}; valid: {list(VARIANTS)}")
     out, report = Path(args.out), Path(args.report_dir)
     for v in variants:
-        cmd = sweep_command(v, args.seeds, out, report)
+        cmd = sweep_command(v, args.seeds, out, report, args.task, args.epochs)
         if args.report_only:
             cmd.insert(cmd.index("--report-dir"), "--only-report")
         print(" ".join(cmd), flush=True)

@@ -24,7 +24,7 @@ def test_every_ablation_variant_is_a_valid_rgcrl_config():
     for name, overrides in ablations.VARIANTS.items():
         cfg = validate_rgcrl(load_config(RGCRL_CFG, overrides))
         configs[name] = (cfg.attack.omega, cfg.rgcac.lr_lambda, cfg.rgcac.lambda_init,
-                         cfg.rgcac.beta, cfg.rgcac.train_attack)
+                         cfg.rgcac.beta, cfg.rgcac.train_attack, cfg.rgcac.robust_goals)
     assert len(set(configs.values())) == len(configs)
     assert configs["fixed_lambda10"][1:3] == (0.0, 10.0)
 
