@@ -159,9 +159,9 @@ def validate_attack(section: DictConfig, name: str = "attack") -> DictConfig:
     for field in ("whitebox_steps", "blackbox_iterations"):
         v = section[field]
         _check(isinstance(v, int) and v >= 1, f"{name}.{field}", v, "must be an int >= 1")
-    _check(section.step_rule in ("frank_wolfe", "jacobian", "normalized", "paper"),
-           f"{name}.step_rule", section.step_rule,
-           "must be 'frank_wolfe', 'jacobian', 'normalized' or 'paper'")
+    from rgcrl_trl.attacks.whitebox import STEP_RULES   # the white-box's own list
+    _check(section.step_rule in STEP_RULES, f"{name}.step_rule", section.step_rule,
+           f"must be one of {list(STEP_RULES)}")
     if "whitebox_restarts" in section:
         v = section.whitebox_restarts
         _check(isinstance(v, int) and not isinstance(v, bool) and v >= 1,
