@@ -109,11 +109,9 @@ def main(argv=None) -> int:
         return 0
     rows = pool(results, args.task)
     (out / "breakdown.md").write_text(table(rows))
-    with (out / "breakdown.csv").open("w") as fh:
-        keys = list(rows[0])
-        fh.write(",".join(keys) + "\n")
-        fh.writelines(",".join(str(r[k]) for k in keys) + "\n" for r in rows)
     from rgcrl_trl.sweep.figures import plot_budget
+    from rgcrl_trl.sweep.pool import write_csv
+    write_csv(rows, out / "breakdown.csv")
     plot_budget(rows, out.parent.parent / f"{args.task}_{args.attack}.png", attack=args.attack,
                 log_x=True)
     print((out / "breakdown.md").read_text())

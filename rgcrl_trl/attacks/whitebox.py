@@ -124,9 +124,8 @@ class WhiteBoxAttack(DeltaAttack):
 
     @property
     def needs_clean_action(self) -> bool:
-        # the Jacobian rule takes pi(s||g) from its own forward, and needs it only to check
-        # its candidates with f
-        return self.step_rule != "jacobian" or self.candidates > 1
+        # the Jacobian rule's own forward at Delta_bar is pi(s||g): no separate clean forward
+        return self.step_rule != "jacobian"
 
     def _search(self, flat, obs, clean_action, dims):
         if self.step_rule == "frank_wolfe":
