@@ -439,8 +439,8 @@ def loops(task: str, episodes: int, rgcrl_variants=()) -> list[dict]:
     except ImportError:
         print("stable-baselines3 not installed (pip install -e .[bench]); SB3 row skipped")
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for name, run in runs:
+    for name, run in runs:
+        with tempfile.TemporaryDirectory() as tmp:   # one run dir per loop: variants share a name
             r = run(tmp)
             r["loop"] = name
             rows.append(r)
