@@ -9,7 +9,8 @@ env (:class:`~rgcrl_trl.attacks.learned.AdversaryMDP`) turns it into a perturbat
 L1 balls of the ``attack`` section (times ``adversary.budget_scale``), lets the victim act on
 the perturbed observation, and rewards the adversary with the victim's failure (+1 per step
 not at the goal; ``adversary.reward=distance``: the victim's distance to the goal in units of
-the success threshold, a shaped reward). Everything else is TD3-HER's recipe without hindsight relabelling: config,
+the success threshold, a shaped reward; ``adversary.reward=divergence``: the failure plus
+``adversary.divergence_weight`` times the victim's Eq. 4 divergence at the step). Everything else is TD3-HER's recipe without hindsight relabelling: config,
 seeds, envs, agent, loss, collector, buffer, optimisers, trainer, train. The per-epoch
 evaluation ``eval/success_rate`` is the victim's success under the adversary (lower is a
 stronger adversary).
@@ -56,18 +57,25 @@ def validate_adversary(cfg):
     p = cfg.adversary.sharpness
     if not (isinstance(p, (int, float)) and 1 <= p <= 64):
         raise ConfigError(f"adversary.sharpness={p!r} is invalid: must be a number in [1, 64]")
+    w = cfg.adversary.get("divergence_weight", 10.0)
+    if isinstance(w, bool) or not (isinstance(w, (int, float)) and w > 0):
+        raise ConfigError(f"adversary.divergence_weight={w!r} is invalid: must be a number > 0")
+    if cfg.replay.relabel_ratio != 0:
+        raise ConfigError(f"replay.relabel_ratio={cfg.replay.relabel_ratio!r} is invalid for an "
+                          f"adversary: a relabelled goal would change the victim's task; must be 0")
     return cfg
 
 
 def make_adversary_envs(cfg, victim):
     """``(train_env, eval_env, reward_fn)``: the victim's task wrapped in the adversary's MDP,
-    and the adversary's reward (``adversary.reward``), which the replay buffer recomputes."""
+    and the adversary's reward (``adversary.reward``), which the env computes at each step."""
     P = PerturbationSet(cfg.attack.delta_m * cfg.adversary.budget_scale,
                         cfg.attack.delta_a * cfg.adversary.budget_scale)
     T = cfg.env.episode_steps
     envs = [make_env(cfg.env.task, seed=seed, max_episode_steps=T)
             for seed in (cfg.env.seed, eval_seed(cfg))]
-    reward_fn = AdversaryReward(goal_reward_fn(envs[0]), cfg.adversary.reward)
+    reward_fn = AdversaryReward(goal_reward_fn(envs[0]), cfg.adversary.reward,
+                                divergence_weight=float(cfg.adversary.get("divergence_weight", 10.0)))
     out = {"output_map": cfg.adversary.output_map, "sharpness": float(cfg.adversary.sharpness)}
     return (*(TransformedEnv(e, AdversaryMDP(victim, P, reward_fn=reward_fn, **out))
               for e in envs), reward_fn)
@@ -93,9 +101,10 @@ def main(overrides=None):
     target_update = SoftUpdate(loss, tau=cfg.optim.tau)
 
     # 4. collector and replay buffer (whole episodes, no relabelling: replay.relabel_ratio=0;
-    #    the buffer recomputes each sampled reward with the adversary's reward_fn)
+    #    the buffer keeps each reward as the adversary's env gave it: the "divergence" reward
+    #    is not a function of the goals, so it could not be recomputed)
     collector = make_collector(cfg, env, behaviour)
-    buffer = make_buffer(cfg, env, reward_fn)
+    buffer = make_buffer(cfg, env, recompute_rewards=False)
 
     # 5. optimisers, TD3's delayed actor update
     optim_actor, optim_critic = make_td3_optimizers(cfg, loss)

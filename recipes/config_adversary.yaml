@@ -7,7 +7,9 @@ adversary:
   victim: ""               # the victim: a released policy (models/...) or a run's checkpoint.pt / state.pt (required)
   budget_scale: 1.0        # multiple of the attack section's delta_m, delta_a the adversary may use
   reward: failure          # failure: +1 per step the victim is off the goal (sparse); distance: the victim's
-                           # distance to the goal / the success threshold (shaped, dense: for victims that never fail)
+                           # distance to the goal / the success threshold (shaped, dense: for victims that never fail);
+                           # divergence: failure + divergence_weight * f, the victim's Eq. 4 divergence at the step
+  divergence_weight: 10.0  # weight of f in reward=divergence (f at 1x is about 0.01-0.1 on these tasks)
   output_map: project      # how the adversary's u in [-1,1]^2d becomes Delta: project (r*u projected onto each L1 ball) |
                            # sharpen (the radius shared in proportion to |u_i|^sharpness: vertices, the maximisers, are easy to reach)
   sharpness: 8.0           # the power p of output_map=sharpen

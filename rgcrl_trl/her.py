@@ -61,6 +61,9 @@ class HERTransform(Transform):
         reward_fn: ``reward_fn(achieved_goal, desired_goal) -> reward`` with a trailing
             singleton dim; :class:`rgcrl_trl.envs.GoalReward` (``goal_reward_fn(env)``).
             If it has an ``is_success`` method, the success flag is recomputed with it.
+            ``None`` keeps every reward and success flag as stored; only without
+            relabelling (``relabel_ratio=0``), e.g. for a reward the goals do not determine
+            (the learned adversary's ``"divergence"`` reward).
         episode_length: ``T``; written episodes must have this length.
         relabel_ratio: probability that a transition gets a hindsight goal (0.8, k = 4).
         strategy: ``"future"`` (default), ``"final"`` or ``"episode"``.
@@ -94,6 +97,9 @@ class HERTransform(Transform):
             raise ValueError(f"relabel_ratio must be in [0, 1], got {relabel_ratio!r}")
         if not (isinstance(episode_length, int) and episode_length > 0):
             raise ValueError(f"episode_length must be a positive int, got {episode_length!r}")
+        if reward_fn is None and float(relabel_ratio) > 0:
+            raise ValueError(f"reward_fn=None keeps the stored rewards, which is wrong for a "
+                             f"relabelled goal: it needs relabel_ratio=0, got {relabel_ratio!r}")
         self.__dict__["reward_fn"] = reward_fn  # not a submodule: holds no state to save
         self.episode_length = episode_length
         self.relabel_ratio = float(relabel_ratio)
@@ -172,6 +178,8 @@ class HERTransform(Transform):
         out.set(self.relabelled_key, relabel)
         out.set(self.desired_goal_key, goal)
         out.set(self.next_desired_goal_key, goal)
+        if self.reward_fn is None:          # relabel_ratio == 0: the stored rewards stand
+            return out
         achieved = out.get(self.next_achieved_goal_key)
         reward = out.get(self.next_reward_key)
         out.set(self.next_reward_key, self.reward_fn(achieved, goal).to(reward.dtype))

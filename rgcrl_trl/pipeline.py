@@ -92,10 +92,21 @@ def make_collector(cfg, env, policy) -> Collector:
                      total_frames=total_frames(cfg), auto_register_policy_transforms=False)
 
 
-def make_buffer(cfg, env, reward_fn=None):
+def make_buffer(cfg, env, reward_fn=None, *, recompute_rewards: bool = True):
     """The HER buffer of whole episodes; it recomputes every sampled reward with
-    ``reward_fn`` (default: the task's :class:`~rgcrl_trl.envs.GoalReward`)."""
-    reward_fn = goal_reward_fn(env) if reward_fn is None else reward_fn
+    ``reward_fn`` (default: the task's :class:`~rgcrl_trl.envs.GoalReward`), or, with
+    ``recompute_rewards=False`` (only with ``replay.relabel_ratio=0``), keeps the rewards
+    as collected."""
+    if not recompute_rewards:
+        if reward_fn is not None:
+            raise ValueError("make_buffer: recompute_rewards=False keeps the collected rewards; "
+                             "do not pass a reward_fn")
+        if cfg.replay.relabel_ratio != 0:
+            raise ConfigError(f"replay.relabel_ratio={cfg.replay.relabel_ratio!r} is invalid "
+                              f"here: the rewards cannot be recomputed for a relabelled goal; "
+                              f"must be 0")
+    elif reward_fn is None:
+        reward_fn = goal_reward_fn(env)
     return make_her_replay_buffer(reward_fn, episode_length=cfg.env.episode_steps,
                                   buffer_transitions=cfg.replay.buffer_transitions,
                                   batch_size=cfg.replay.batch_size,

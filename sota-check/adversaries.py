@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SET = re.compile(r"^x(?P<scale>[0-9.]+)_(?P<reward>failure|distance)(?:_(?P<map>sharpen))?$")
+SET = re.compile(r"^x(?P<scale>[0-9.]+)_(?P<reward>failure|distance|divergence)(?:_(?P<map>sharpen))?$")
 
 
 def train_command(task: str, victim: str, scale: str, reward: str, epochs: int,
@@ -53,7 +53,7 @@ def main(argv=None) -> int:
                    help="comma-separated models/<task>/<victim>.pt names (default: td3_her and "
                         "rgcrl seeds 0-2)")
     p.add_argument("--sets", default="x1_failure,x1_distance,x4_distance",
-                   help="comma-separated x<budget scale>_<failure|distance>[_sharpen] "
+                   help="comma-separated x<budget scale>_<failure|distance|divergence>[_sharpen] "
                         "(_sharpen: adversary.output_map=sharpen)")
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--out", default="runs/adversaries")
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     sets = [s for s in args.sets.split(",") if s]
     bad = [s for s in sets if not SET.match(s)]
     if bad:
-        p.error(f"sets {bad} are not of the form x<scale>_<failure|distance>[_sharpen]")
+        p.error(f"sets {bad} are not of the form x<scale>_<failure|distance|divergence>[_sharpen]")
     missing = [v for v in victims if not (ROOT / "models" / args.task / f"{v}.pt").is_file()]
     if missing:
         p.error(f"no released policy models/{args.task}/<victim>.pt for {missing}")

@@ -98,6 +98,22 @@ def test_relabel_ratio():
     assert not s0["relabelled"].any() and s1["relabelled"].all()
 
 
+def test_without_a_reward_fn_the_stored_rewards_stand():
+    """reward_fn=None (no relabelling): every sampled reward and success flag is the one
+    written, even one the goals do not determine; refused where goals are relabelled."""
+    rb = make_her_replay_buffer(None, episode_length=T, buffer_transitions=4 * T,
+                                batch_size=256, relabel_ratio=0.0)
+    ep = episode(1)
+    ep["next", "reward"] = ep["observation"][:, 1:2] * 0.5          # 0.5 t: not a goal reward
+    ep["next", "is_success"] = ep["observation"][:, 1:2] > 4
+    rb.extend(ep.unsqueeze(0))
+    s = rb.sample()
+    torch.testing.assert_close(s["next", "reward"], s["observation"][:, 1:2] * 0.5)
+    assert torch.equal(s["next", "is_success"], s["observation"][:, 1:2] > 4)
+    with pytest.raises(ValueError, match="needs relabel_ratio=0, got 0.8"):
+        HERTransform(None, T, relabel_ratio=0.8)
+
+
 def test_time_steps_uniform():
     torch.manual_seed(2)
     s = filled(2, capacity=4, batch=20000).sample()

@@ -79,11 +79,11 @@ def test_the_adversary_mdp_steps_the_victim_on_the_perturbed_observation():
     assert out["action"].shape == (12,)              # the rollout keeps the adversary's action
 
 
-@pytest.mark.parametrize("kind", ["failure", "distance"])
+@pytest.mark.parametrize("kind", ["failure", "distance", "divergence"])
 def test_the_replay_buffer_gives_the_adversary_its_own_reward(kind):
-    """The HER buffer recomputes every sampled reward from the goals. Built with the
-    adversary's reward_fn, the replayed reward is the one the adversary's env gave (failure:
-    +1 off the goal), not the victim's (-1): the adversary learns to make the victim fail."""
+    """The recipe's buffer keeps every reward as the adversary's env gave it (no relabelling):
+    the replayed reward is the adversary's (failure: +1 off the goal), never the victim's
+    (-1), also for the divergence reward, which the goals alone do not determine."""
     from rgcrl_trl.config import load_config
     from rgcrl_trl.pipeline import make_buffer
 
@@ -94,21 +94,62 @@ def test_the_replay_buffer_gives_the_adversary_its_own_reward(kind):
     victim, _, _ = make_actor_critic(make_env("Reach", seed=0))
     env, _, reward_fn = mod.make_adversary_envs(cfg, victim)
     episode = env.rollout(cfg.env.episode_steps, break_when_any_done=False)
-    buffer = make_buffer(cfg, env, reward_fn)
+    buffer = make_buffer(cfg, env, recompute_rewards=False)
     buffer.extend(episode.unsqueeze(0))
     sample = buffer.sample()
     nxt = sample["next"]
-    torch.testing.assert_close(nxt["reward"], reward_fn(nxt["achieved_goal"], nxt["desired_goal"]))
     collected = episode["next", "reward"]
+    # each sampled transition carries the reward collected at its own step
+    step = (episode["observation"].unsqueeze(0) == sample["observation"].unsqueeze(1)).all(-1)
+    assert bool((step.sum(-1) == 1).all())
+    torch.testing.assert_close(nxt["reward"], collected[step.float().argmax(-1)])
     assert (collected >= 0).all() and (nxt["reward"] >= 0).all()   # never the victim's -1
     if kind == "failure":
         assert set(collected.unique().tolist()) <= {0.0, 1.0}
-    else:
+        torch.testing.assert_close(nxt["reward"], reward_fn(nxt["achieved_goal"],
+                                                            nxt["desired_goal"]))
+    elif kind == "distance":
         d = torch.linalg.vector_norm(episode["next", "achieved_goal"] - episode["next", "desired_goal"],
                                      dim=-1, keepdim=True)
         torch.testing.assert_close(collected, d / 0.05)
+    else:                    # failure + 10 f: f > 0 on every step of an untrained victim
+        failure = reward_fn(episode["next", "achieved_goal"], episode["next", "desired_goal"],
+                            torch.zeros(cfg.env.episode_steps))
+        assert bool((collected > failure).all())
     with pytest.raises(ValueError, match="adversary reward"):
         AdversaryReward(reward_fn.victim_reward, "fear")
+    with pytest.raises(ValueError, match="divergence_weight"):
+        AdversaryReward(reward_fn.victim_reward, "divergence", divergence_weight=0)
+    with pytest.raises(ValueError, match="needs the victim's divergence"):
+        AdversaryReward(reward_fn.victim_reward, "divergence")(nxt["achieved_goal"],
+                                                               nxt["desired_goal"])
+    with pytest.raises(ConfigError, match="replay.relabel_ratio=0.8"):
+        make_buffer(load_config(mod.CONFIG, ["replay.relabel_ratio=0.8"]), env,
+                    recompute_rewards=False)
+
+
+def test_the_divergence_reward_is_the_failure_plus_the_victims_eq4_divergence():
+    """reward=divergence: failure + w * ||pi(s||g) - pi(s~||g)||_2 of the victim at the step,
+    with s~ the observation the adversary's u perturbs it to."""
+    from rgcrl_trl.envs import goal_reward_fn
+    torch.manual_seed(0)
+    base = make_env("Reach", seed=3)
+    victim, _, _ = make_actor_critic(base)
+    P = PerturbationSet(0.05, 0.05)
+    fn = AdversaryReward(goal_reward_fn(base), "divergence", divergence_weight=4.0)
+    env = TransformedEnv(base, AdversaryMDP(victim, P, reward_fn=fn))
+    check_env_specs(env)
+    td = env.reset()
+    u = torch.rand(12) * 2 - 1
+    obs, goal = td["observation"], td["desired_goal"]
+    s_tilde = P.apply({"observation": obs}, adversary_delta(u, P, (6,)), (6,))["observation"]
+    act = lambda o: victim(TensorDict({"observation": o, "desired_goal": goal}, []))["action"]  # noqa: E731
+    f = torch.linalg.vector_norm(act(obs) - act(s_tilde)).detach()
+    out = env.step(td.set("action", u))
+    failure = 1.0 - float(fn.is_success(out["next", "achieved_goal"], out["next", "desired_goal"]))
+    torch.testing.assert_close(out["next", "reward"], torch.tensor([failure + 4.0 * float(f)]))
+    assert float(f) > 0
+    assert "_victim_divergence" not in out.keys(True, True)   # the key stays inside the step
 
 
 @pytest.mark.slow
@@ -155,6 +196,8 @@ def test_adversary_recipe_refuses_an_unknown_reward_or_map(tmp_path):
     from pathlib import Path
     victim = Path(__file__).resolve().parents[1] / "models" / "Reach" / "td3_her_s0.pt"
     for bad, match in (("adversary.reward=fear", "adversary.reward='fear'"),
+                       ("adversary.divergence_weight=-1", "adversary.divergence_weight=-1"),
+                       ("replay.relabel_ratio=0.5", "replay.relabel_ratio=0.5"),
                        ("adversary.output_map=vertex", "adversary.output_map='vertex'"),
                        ("adversary.sharpness=100", "adversary.sharpness=100")):
         with pytest.raises(ConfigError, match=match):

@@ -11,11 +11,14 @@ project`, the exact Euclidean projection onto the ball, is its last layer), then
   ``(s~, g)`` is computed and sent to the simulator; the reward is an
   :class:`AdversaryReward` of the next achieved goal and the goal: ``"failure"`` (default,
   the negated victim reward: +1 for every step the victim is not at the goal, 0 when it
-  is) or ``"distance"`` (shaped: the victim's distance to the goal in units of the success
-  threshold, dense where the victim always succeeds). Any off-policy learner of this
-  library trains on it (``recipes/adversary.py``: TD3, no hindsight relabelling:
-  relabelling would change the victim's task). The replay buffer must recompute rewards
-  with the same :class:`AdversaryReward` (the HER buffer recomputes every sampled reward).
+  is), ``"distance"`` (shaped: the victim's distance to the goal in units of the success
+  threshold, dense where the victim always succeeds) or ``"divergence"`` (shaped by Eq. 4:
+  the failure plus a multiple of the victim's divergence ``f`` at the step). Any
+  off-policy learner of this library trains on it (``recipes/adversary.py``: TD3, no
+  hindsight relabelling: relabelling would change the victim's task). The replay buffer
+  keeps each reward as the env gave it (``make_buffer(..., recompute_rewards=False)``): a
+  buffer that recomputed rewards with the victim's reward function would train the
+  adversary to help the victim.
 * :class:`LearnedAttack` is the trained adversary as an attack of the zoo (``--attack
   learned:<path>`` in :mod:`rgcrl_trl.evaluate` and the sweep).
 
@@ -33,37 +36,65 @@ from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from .base import DeltaAttack
+from .objective import action_divergence
 from .perturbation import PerturbationSet
 
 __all__ = ["ADVERSARY_REWARDS", "OUTPUT_MAPS", "AdversaryMDP", "AdversaryReward", "LearnedAttack",
            "adversary_delta", "load_adversary"]
 
-ADVERSARY_REWARDS = ("failure", "distance")
+ADVERSARY_REWARDS = ("failure", "distance", "divergence")
+#: where :class:`AdversaryMDP` passes the step's victim divergence ``f`` from its inverse
+#: (action) call to its step (not kept in the env's output)
+DIVERGENCE_KEY = "_victim_divergence"
 #: how the adversary's output becomes a perturbation (:func:`adversary_delta`)
 OUTPUT_MAPS = ("project", "sharpen")
 
 
 class AdversaryReward(torch.nn.Module):
-    """The adversary's reward from ``(achieved_goal, desired_goal)``, with the victim task's
-    :class:`~rgcrl_trl.envs.GoalReward`: ``"failure"`` = ``-victim_reward`` (sparse: 1 off the
-    goal, 0 at it), ``"distance"`` = ``||ag - g|| / threshold``. ``is_success`` is the
-    victim's (the success flags stay the victim's)."""
+    """The adversary's reward, with the victim task's :class:`~rgcrl_trl.envs.GoalReward`:
 
-    def __init__(self, victim_reward, kind: str = "failure"):
+    * ``"failure"`` = ``-victim_reward`` (sparse: 1 off the goal, 0 at it);
+    * ``"distance"`` = ``||ag - g|| / threshold`` (shaped by the goal distance);
+    * ``"divergence"`` = ``failure + divergence_weight * f``, with ``f`` the victim's Eq. 4
+      divergence ``||pi(s||g) - pi(s~||g)||_2`` at the step (shaped by the attack
+      objective: dense wherever the perturbation moves the victim's action). It needs ``f``,
+      which :class:`AdversaryMDP` computes; the goals alone do not give it, so a replay
+      buffer must keep this reward as collected (``make_buffer(..., recompute_rewards=
+      False)``), not recompute it.
+
+    ``is_success`` is the victim's (the success flags stay the victim's)."""
+
+    def __init__(self, victim_reward, kind: str = "failure", divergence_weight: float = 10.0):
         super().__init__()
         if kind not in ADVERSARY_REWARDS:
             raise ValueError(f"adversary reward must be one of {ADVERSARY_REWARDS}, got {kind!r}")
+        if not (isinstance(divergence_weight, (int, float)) and divergence_weight > 0):
+            raise ValueError(f"divergence_weight must be a positive number, got "
+                             f"{divergence_weight!r}")
         self.__dict__["victim_reward"] = victim_reward   # stateless; not a submodule
         self.kind = kind
+        self.divergence_weight = float(divergence_weight)
+
+    @property
+    def needs_divergence(self) -> bool:
+        return self.kind == "divergence"
 
     def is_success(self, achieved_goal: torch.Tensor, desired_goal: torch.Tensor) -> torch.Tensor:
         return self.victim_reward.is_success(achieved_goal, desired_goal)
 
-    def forward(self, achieved_goal: torch.Tensor, desired_goal: torch.Tensor) -> torch.Tensor:
+    def forward(self, achieved_goal: torch.Tensor, desired_goal: torch.Tensor,
+                divergence: torch.Tensor | None = None) -> torch.Tensor:
+        if self.kind == "distance":
+            return (self.victim_reward.distance(achieved_goal, desired_goal)
+                    / self.victim_reward.distance_threshold)
+        failure = -self.victim_reward(achieved_goal, desired_goal)
         if self.kind == "failure":
-            return -self.victim_reward(achieved_goal, desired_goal)
-        return (self.victim_reward.distance(achieved_goal, desired_goal)
-                / self.victim_reward.distance_threshold)
+            return failure
+        if divergence is None:
+            raise ValueError("the 'divergence' adversary reward needs the victim's divergence f "
+                             "of the step (AdversaryMDP computes it); it cannot be recomputed "
+                             "from the goals")
+        return failure + self.divergence_weight * divergence.reshape(failure.shape).to(failure.dtype)
 
 
 def adversary_delta(u: torch.Tensor, perturbation: PerturbationSet, dims,
@@ -144,9 +175,16 @@ class AdversaryMDP(Transform):
         perturbed = self.perturbation.apply({self.obs_key: obs}, delta, dims)[self.obs_key]
         victim_in = tensordict.select(*self.victim.in_keys, strict=False).clone(False)
         victim_in.set(self.obs_key, perturbed)
+        needs_f = self.reward_fn is not None and self.reward_fn.needs_divergence
+        if needs_f:   # clean and perturbed in one victim call
+            clean_in = tensordict.select(*self.victim.in_keys, strict=False).clone(False)
+            victim_in = torch.stack([victim_in, clean_in], 0)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             action = self.victim(victim_in).get("action")
         tensordict = tensordict.clone(False)
+        if needs_f:
+            action, clean_action = action.unbind(0)
+            tensordict.set(DIVERGENCE_KEY, action_divergence(clean_action, action))
         tensordict.set("action", action)
         return tensordict
 
@@ -155,9 +193,10 @@ class AdversaryMDP(Transform):
         if self.reward_fn is None:
             next_tensordict.set("reward", -reward)                      # the victim's failure
         else:
+            extra = ((tensordict.get(DIVERGENCE_KEY),) if self.reward_fn.needs_divergence else ())
             next_tensordict.set("reward", self.reward_fn(
                 next_tensordict.get("achieved_goal"),
-                next_tensordict.get("desired_goal")).to(reward.dtype))
+                next_tensordict.get("desired_goal"), *extra).to(reward.dtype))
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
