@@ -154,12 +154,13 @@ def synthetic_batch(env, n: int = BATCH, seed: int = 0):
 
 
 def build_update(env, method: str, variant: str):
-    """``step_fn``: one learning step (stepper.step + SoftUpdate) as the recipes do."""
+    """``step_fn``: one learning step (stepper.step + the target update) as the recipes do."""
     from torchrl.objectives import SoftUpdate, TD3Loss
     from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
     from rgcrl_trl.models import make_actor_critic
     from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
+    from rgcrl_trl.objectives.target_update import PolyakUpdate
     from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
     from rgcrl_trl.pipeline import trainable
 
@@ -168,7 +169,7 @@ def build_update(env, method: str, variant: str):
     normalizer.update(synthetic_batch(env, 1000, seed=1))
     spec = env.full_action_spec["action"]
     adam = functools.partial(torch.optim.Adam, lr=1e-3)
-    if "fused adam" in variant:
+    if "fused adam" in variant.lower():   # the variant names say "fused Adam"
         adam = functools.partial(torch.optim.Adam, lr=1e-3, fused=True)
     kw = dict(action_spec=spec, num_qvalue_nets=2, policy_noise=0.2, noise_clip=0.5)
     if method == "td3":
@@ -177,7 +178,8 @@ def build_update(env, method: str, variant: str):
     else:
         loss = RGCACLoss(actor, critic, beta=0.015, **kw)
     loss.make_value_estimator(gamma=0.98)
-    target = SoftUpdate(loss, tau=0.005)
+    soft = variant.startswith("torchrl") or "SoftUpdate" in variant    # TorchRL as it ships
+    target = (SoftUpdate if soft else PolyakUpdate)(loss, tau=0.005)
     oa, oc = adam(trainable(loss.actor_network_params)), adam(trainable(loss.qvalue_network_params))
     if method == "td3":
         stepper = TD3OptimizationStepper(oa, oc, policy_update_delay=2)
@@ -201,8 +203,10 @@ def build_update(env, method: str, variant: str):
 
 
 def update_variants() -> list[tuple[str, str]]:
-    """The baseline (TorchRL's TD3 as it ships) and the two recipes' learning steps."""
+    """The baseline (TorchRL's TD3 as it ships), the TD3-HER step with TorchRL's SoftUpdate
+    (the PolyakUpdate lever), and the two recipes' learning steps."""
     return [("td3", "torchrl TD3Loss + TD3OptimizationStepper"),
+            ("td3", "GoalConditionedTD3Loss + fused Adam, TorchRL SoftUpdate (before 2026-12-16)"),
             ("td3", "GoalConditionedTD3Loss + fused Adam (TD3-HER recipe)"),
             ("rgcac", "RGCACLoss + RGCACOptimizationStepper + fused Adam (RGCRL recipe)")]
 

@@ -21,7 +21,6 @@ import sys
 from pathlib import Path
 
 from torchrl.envs import TransformedEnv
-from torchrl.objectives import SoftUpdate
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from rgcrl_trl.attacks.learned import (ADVERSARY_REWARDS, OUTPUT_MAPS, AdversaryMDP,
@@ -31,6 +30,7 @@ from rgcrl_trl.checkpointing import load_policy
 from rgcrl_trl.config import ConfigError, load_config, validate
 from rgcrl_trl.envs import goal_reward_fn, make_env
 from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
+from rgcrl_trl.objectives.target_update import PolyakUpdate
 from rgcrl_trl.pipeline import (eval_seed, make_agent, make_buffer, make_collector,
                                 make_td3_optimizers, make_trainer, register_standard_hooks,
                                 setup_run, td3_loss_kwargs, train, cli)
@@ -98,7 +98,7 @@ def main(overrides=None):
     # 3. TD3 (clipped double-Q, target smoothing), as TD3-HER
     loss = GoalConditionedTD3Loss(actor, critic, loss_function="l2", **td3_loss_kwargs(cfg, env))
     loss.make_value_estimator(gamma=cfg.optim.gamma)
-    target_update = SoftUpdate(loss, tau=cfg.optim.tau)
+    target_update = PolyakUpdate(loss, tau=cfg.optim.tau)   # SoftUpdate, less Python per step
 
     # 4. collector and replay buffer (whole episodes, no relabelling: replay.relabel_ratio=0;
     #    the buffer keeps each reward as the adversary's env gave it: the "divergence" reward

@@ -17,11 +17,12 @@ import sys
 from pathlib import Path
 
 import torch
-from torchrl.objectives import DDPGLoss, SoftUpdate
+from torchrl.objectives import DDPGLoss
 
 from rgcrl_trl.attacks.config import attack_from_config
 from rgcrl_trl.config import ConfigError, load_config, validate
 from rgcrl_trl.objectives.rddpg import AdversarialObservations
+from rgcrl_trl.objectives.target_update import PolyakUpdate
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
                                 make_trainer, register_standard_hooks, setup_run, train, cli, trainable)
 from rgcrl_trl.steppers import SummedLossStepper
@@ -55,7 +56,7 @@ def main(overrides=None):
     # 3. loss: DDPG with target actor and critic (soft-updated, tau = optim.tau)
     loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True, loss_function="l2")
     loss.make_value_estimator(gamma=cfg.optim.gamma)
-    target_update = SoftUpdate(loss, tau=cfg.optim.tau)
+    target_update = PolyakUpdate(loss, tau=cfg.optim.tau)   # SoftUpdate, less Python per step
 
     # 4. adversarial training batches: the critic attack of Pattanaik et al. on the current
     #    actor and critic, the `attack` section's budget, a share adv_prob of each batch

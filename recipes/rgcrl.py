@@ -15,11 +15,11 @@ import sys
 from pathlib import Path
 
 import torch
-from torchrl.objectives import SoftUpdate
 
 from rgcrl_trl.attacks.config import attack_from_config
 from rgcrl_trl.config import load_config, validate_rgcrl
 from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
+from rgcrl_trl.objectives.target_update import PolyakUpdate
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
                                 make_td3_optimizers, make_trainer, register_standard_hooks,
                                 setup_run, td3_loss_kwargs, train, cli)
@@ -42,7 +42,7 @@ def main(overrides=None):
                      lambda_max=cfg.rgcac.lambda_max,
                      robust_goals=cfg.rgcac.get("robust_goals", "all"))
     loss.make_value_estimator(gamma=cfg.optim.gamma)
-    target_update = SoftUpdate(loss, tau=cfg.optim.tau)
+    target_update = PolyakUpdate(loss, tau=cfg.optim.tau)   # SoftUpdate, less Python per step
 
     # 4. the loss-side attack (rgcac.train_attack: the mixed attack of Eq. 3 by default),
     #    writing loss.tensor_keys.perturbed_observation

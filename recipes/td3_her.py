@@ -13,11 +13,11 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from torchrl.objectives import SoftUpdate
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from rgcrl_trl.config import load_config, validate
 from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
+from rgcrl_trl.objectives.target_update import PolyakUpdate
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
                                 make_td3_optimizers, make_trainer, register_standard_hooks,
                                 setup_run, td3_loss_kwargs, train, cli)
@@ -38,7 +38,7 @@ def main(overrides=None):
     #    (TorchRL's TD3Loss, its twin critics evaluated as one stacked network)
     loss = GoalConditionedTD3Loss(actor, critic, loss_function="l2", **td3_loss_kwargs(cfg, env))
     loss.make_value_estimator(gamma=cfg.optim.gamma)
-    target_update = SoftUpdate(loss, tau=cfg.optim.tau)
+    target_update = PolyakUpdate(loss, tau=cfg.optim.tau)   # SoftUpdate, less Python per step
 
     # 4. collector (one whole episode per batch), replay buffer of episodes + HER
     collector = make_collector(cfg, env, behaviour)

@@ -226,7 +226,8 @@ class RGCACOptimizationStepper(TD3OptimizationStepper):
     3. every ``policy_update_delay`` steps: actor step on ``loss.actor_loss`` (Eq. 24-25),
        then the dual step (Eq. 26) on that actor step's f.
 
-    The target update (Eq. 18) is the trainer's ``post_optim`` hook (``SoftUpdate``).
+    The target update (Eq. 18) is the trainer's ``post_optim`` hook (``PolyakUpdate``:
+    TorchRL's ``SoftUpdate`` with a one-pass step).
     Gradient clipping (the trainer's ``clip_norm``) and priority updates are TorchRL's
     ``TD3OptimizationStepper``'s. Its ``state_dict`` adds the dual optimiser's state.
     """
