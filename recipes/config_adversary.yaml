@@ -11,7 +11,9 @@ adversary:
                            # divergence: failure + divergence_weight * f, the victim's Eq. 4 divergence at the step
   divergence_weight: 10.0  # weight of f in reward=divergence (f at 1x is about 0.01-0.1 on these tasks)
   output_map: project      # how the adversary's u in [-1,1]^2d becomes Delta: project (r*u projected onto each L1 ball) |
-                           # sharpen (the radius shared in proportion to |u_i|^sharpness: vertices, the maximisers, are easy to reach)
+                           # sharpen (the radius shared in proportion to |u_i|^sharpness: vertices, the maximisers, are easy to reach) |
+                           # director (PA-AD: u in [-1,1]^A is a direction in the victim's action space; Delta is the vertex
+                           # that moves the victim's action furthest along u, from the victim's gradient)
   sharpness: 8.0           # the power p of output_map=sharpen
 replay:
   relabel_ratio: 0.0       # no hindsight relabelling: a relabelled goal would change the victim's task

@@ -4,9 +4,9 @@
     python sota-check/adversaries.py [--task Reach] [--victims td3_her_s0,rgcrl_s0]
         [--sets x1_failure,x1_distance,x4_distance] [--epochs 10] [--out runs/adversaries]
 
-For every victim ``models/<task>/<victim>.pt`` and every set ``x<scale>_<reward>[_sharpen]`` it
+For every victim ``models/<task>/<victim>.pt`` and every set ``x<scale>_<reward>[_sharpen|_director]`` it
 trains one adversary with ``recipes/adversary.py`` (``adversary.budget_scale=<scale>``,
-``adversary.reward=<reward>``, ``adversary.output_map=sharpen`` with the suffix, ``env.seed`` = the victim's seed, ``collector.epochs``) into
+``adversary.reward=<reward>``, ``adversary.output_map=sharpen`` / ``director`` with the suffix, ``env.seed`` = the victim's seed, ``collector.epochs``) into
 ``<out>/<task>/<set>/<victim>`` (resumed from its ``state.pt`` if one is there, skipped when
 its ``checkpoint.pt`` exists), then releases it as
 ``models/adversaries/<task>/<set>/<victim>.pt`` (``python -m rgcrl_trl.export``). The audit
@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SET = re.compile(r"^x(?P<scale>[0-9.]+)_(?P<reward>failure|distance|divergence)(?:_(?P<map>sharpen))?$")
+SET = re.compile(r"^x(?P<scale>[0-9.]+)_(?P<reward>failure|distance|divergence)(?:_(?P<map>sharpen|director))?$")
 
 
 def train_command(task: str, victim: str, scale: str, reward: str, epochs: int,
@@ -53,8 +53,8 @@ def main(argv=None) -> int:
                    help="comma-separated models/<task>/<victim>.pt names (default: td3_her and "
                         "rgcrl seeds 0-2)")
     p.add_argument("--sets", default="x1_failure,x1_distance,x4_distance",
-                   help="comma-separated x<budget scale>_<failure|distance|divergence>[_sharpen] "
-                        "(_sharpen: adversary.output_map=sharpen)")
+                   help="comma-separated x<budget scale>_<failure|distance|divergence>[_sharpen|_director] "
+                        "(_sharpen, _director: adversary.output_map=sharpen, director)")
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--out", default="runs/adversaries")
     p.add_argument("--commit", default=None, help="the commit recorded in the released files")
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     sets = [s for s in args.sets.split(",") if s]
     bad = [s for s in sets if not SET.match(s)]
     if bad:
-        p.error(f"sets {bad} are not of the form x<scale>_<failure|distance|divergence>[_sharpen]")
+        p.error(f"sets {bad} are not of the form x<scale>_<failure|distance|divergence>[_sharpen|_director]")
     missing = [v for v in victims if not (ROOT / "models" / args.task / f"{v}.pt").is_file()]
     if missing:
         p.error(f"no released policy models/{args.task}/<victim>.pt for {missing}")

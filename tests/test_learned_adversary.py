@@ -79,6 +79,41 @@ def test_the_adversary_mdp_steps_the_victim_on_the_perturbed_observation():
     assert out["action"].shape == (12,)              # the rollout keeps the adversary's action
 
 
+def test_the_director_map_is_the_vertex_that_moves_the_victim_along_u():
+    """output_map=director (PA-AD): the env's action is a direction u in the victim's action
+    space (4 on Reach... 3 here); Delta is feasible and, on a linear victim, the exact
+    maximiser of <u, pi(s~) - pi(s)> over every vertex of both balls."""
+    from rgcrl_trl.attacks.learned import director_delta
+    torch.manual_seed(0)
+    P = PerturbationSet(0.05, 0.02)
+    W = torch.randn(3, 6)
+    victim_action = lambda o: o["observation"] @ W.T          # noqa: E731  (linear victim)
+    obs = {"observation": torch.randn(5, 6)}
+    u = torch.rand(5, 3) * 2 - 1
+    delta = director_delta(victim_action, obs, u, P, (6,))
+    assert bool(P.is_feasible(delta, (6,)).all())
+    gain = lambda d: ((victim_action(P.apply(obs, d, (6,))) - victim_action(obs)) * u).sum(-1)  # noqa: E731
+    best = torch.full((5,), -float("inf"))
+    for i in range(6):                     # every vertex: one coordinate of each ball, a sign
+        for j in range(6):
+            for si in (-1, 1):
+                for sj in (-1, 1):
+                    v = torch.zeros(5, 12)
+                    v[:, i], v[:, 6 + j] = si * 0.05, sj * 0.02
+                    best = torch.maximum(best, gain(v))
+    torch.testing.assert_close(gain(delta), best)
+    # in the adversary's MDP: an action spec of the victim's action size, the victim stepped
+    base = make_env("Reach", seed=3)
+    victim, _, _ = make_actor_critic(base)
+    env = TransformedEnv(base, AdversaryMDP(victim, P, output_map="director"))
+    check_env_specs(env)
+    assert env.full_action_spec["action"].shape == base.full_action_spec["action"].shape
+    out = env.rollout(3)
+    assert out["action"].shape == (3, 3)
+    with pytest.raises(ValueError, match="needs the victim"):
+        adversary_delta(u, P, (6,), "director")
+
+
 @pytest.mark.parametrize("kind", ["failure", "distance", "divergence"])
 def test_the_replay_buffer_gives_the_adversary_its_own_reward(kind):
     """The recipe's buffer keeps every reward as the adversary's env gave it (no relabelling):
@@ -227,3 +262,26 @@ def test_a_sharpened_adversary_is_tested_with_its_own_map(tmp_path):
     new(td)
     torch.testing.assert_close(new.perturbation.norms(new.last_delta, (6,)),
                                torch.full((4, 2), 0.0015))
+
+
+def test_a_director_adversary_trains_and_attacks_at_the_vertices(tmp_path):
+    """A tiny director (PA-AD) adversary run with the divergence reward: learned:<path>
+    reads the map, outputs the victim's action size, and every Delta is a vertex of both
+    balls (one coordinate per ball at the full radius)."""
+    from pathlib import Path
+    from rgcrl_trl.attacks.config import attack_from_config
+    from rgcrl_trl.checkpointing import load_policy
+    victim = Path(__file__).resolve().parents[1] / "models" / "Reach" / "td3_her_s0.pt"
+    recipe("adversary").main([*TINY, f"adversary.victim={victim}", "adversary.output_map=director",
+                              "adversary.reward=divergence", f"logger.out_dir={tmp_path}",
+                              "logger.exp_name=adv"])
+    actor, _, _ = load_policy(victim)
+    attack = attack_from_config(f"learned:{tmp_path / 'adv' / 'checkpoint.pt'}", actor,
+                                {"delta_m": 0.0015, "delta_a": 0.0015})
+    assert attack.output_map == "director"
+    td = make_env("Reach", seed=0).reset().expand(4).clone()
+    td["observation"] = td["observation"] + torch.randn(4, 6) * 0.05
+    attack(td)
+    delta = attack.last_delta
+    assert ((delta != 0).sum(-1) == 2).all()
+    torch.testing.assert_close(attack.perturbation.norms(delta, (6,)), torch.full((4, 2), 0.0015))

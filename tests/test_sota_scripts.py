@@ -50,7 +50,8 @@ def test_the_adversaries_commands_are_valid_adversary_configs(tmp_path):
     adversaries = script("adversaries")
     recipe = load_recipe("adversary")
     for name, output_map in (("x1_failure", "project"), ("x4_distance", "project"),
-                             ("x1_failure_sharpen", "sharpen"), ("x1_divergence_sharpen", "sharpen")):
+                             ("x1_failure_sharpen", "sharpen"), ("x1_divergence_sharpen", "sharpen"),
+                             ("x1_failure_director", "director")):
         m = adversaries.SET.match(name)
         cmd = adversaries.train_command("Push", "rgcrl_s0", m["scale"], m["reward"], 3,
                                         tmp_path / name / "rgcrl_s0", m["map"])

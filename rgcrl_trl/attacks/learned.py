@@ -19,6 +19,12 @@ project`, the exact Euclidean projection onto the ball, is its last layer), then
   keeps each reward as the env gave it (``make_buffer(..., recompute_rewards=False)``): a
   buffer that recomputed rewards with the victim's reward function would train the
   adversary to help the victim.
+* ``output_map="director"`` is PA-AD's split (Sun et al. 2022): the adversary outputs a
+  direction ``u in [-1, 1]^A`` in the victim's *action* space (4 numbers on panda-gym
+  instead of 2d = 36-50), and :func:`director_delta` turns it into the vertex of the balls
+  that moves the victim's action furthest along ``u`` to first order (one victim forward
+  and backward per step: white-box access to the victim, as the gradient attacks have).
+  RL then only has to learn *where* to push the victim, not the state perturbation.
 * :class:`LearnedAttack` is the trained adversary as an attack of the zoo (``--attack
   learned:<path>`` in :mod:`rgcrl_trl.evaluate` and the sweep).
 
@@ -40,14 +46,14 @@ from .objective import action_divergence
 from .perturbation import PerturbationSet
 
 __all__ = ["ADVERSARY_REWARDS", "OUTPUT_MAPS", "AdversaryMDP", "AdversaryReward", "LearnedAttack",
-           "adversary_delta", "load_adversary"]
+           "adversary_delta", "director_delta", "load_adversary"]
 
 ADVERSARY_REWARDS = ("failure", "distance", "divergence")
 #: where :class:`AdversaryMDP` passes the step's victim divergence ``f`` from its inverse
 #: (action) call to its step (not kept in the env's output)
 DIVERGENCE_KEY = "_victim_divergence"
 #: how the adversary's output becomes a perturbation (:func:`adversary_delta`)
-OUTPUT_MAPS = ("project", "sharpen")
+OUTPUT_MAPS = ("project", "sharpen", "director")
 
 
 class AdversaryReward(torch.nn.Module):
@@ -112,6 +118,8 @@ def adversary_delta(u: torch.Tensor, perturbation: PerturbationSet, dims,
     """
     if output_map not in OUTPUT_MAPS:
         raise ValueError(f"output_map must be one of {OUTPUT_MAPS}, got {output_map!r}")
+    if output_map == "director":
+        raise ValueError("output_map='director' needs the victim: use director_delta")
     radius = perturbation.radius_vector(dims, device=u.device, dtype=u.dtype)
     if output_map == "project":
         return perturbation.project(u * radius, dims)
@@ -119,6 +127,29 @@ def adversary_delta(u: torch.Tensor, perturbation: PerturbationSet, dims,
     share = w / perturbation.block_expand(perturbation.block_sum(w, dims), dims).clamp_min(
         torch.finfo(u.dtype).tiny)
     return share * radius * torch.sign(u)
+
+
+def director_delta(victim_action, obs: dict, u: torch.Tensor, perturbation: PerturbationSet,
+                   dims) -> torch.Tensor:
+    """PA-AD's actor (Sun et al. 2022) for a director output ``u in [-1, 1]^A``, a direction
+    in the victim's action space: the vertex of the L1 balls that moves the victim's action
+    furthest along ``u``, to first order, ``argmax_Delta <u, J Delta>`` with ``J`` the
+    victim's Jacobian at ``Delta = 0`` (one forward and one backward of the victim;
+    :meth:`PerturbationSet.vertex_oracle` is the exact linear maximiser over each ball).
+
+    ``victim_action(perturbed_obs) -> action`` is the differentiable victim on a perturbed
+    observation dict; ``obs`` the clean observations; the result is feasible.
+    """
+    n = u.reshape(-1, u.shape[-1]).shape[0]
+    lead = u.shape[:-1]
+    flat_obs = {k: v.reshape(n, v.shape[-1]) for k, v in obs.items()}
+    with torch.enable_grad():
+        delta = perturbation.zeros(n, dims, device=u.device, dtype=u.dtype).requires_grad_(True)
+        action = victim_action({k: v.reshape(*lead, v.shape[-1]) for k, v in
+                                perturbation.apply(flat_obs, delta, dims).items()})
+        (grad,) = torch.autograd.grad((action.reshape(n, -1) * u.reshape(n, -1).detach()).sum(),
+                                      delta)
+    return perturbation.vertex_oracle(grad, dims).reshape(*lead, -1)
 
 
 class AdversaryMDP(Transform):
@@ -158,6 +189,8 @@ class AdversaryMDP(Transform):
         size = self.perturbation.size((d,))
         composite = isinstance(action_spec, Composite)
         leaf = action_spec["action"] if composite else action_spec
+        if self.output_map == "director":     # u is a direction in the victim's action space
+            size = leaf.shape[-1]
         u_spec = Bounded(-1.0, 1.0, shape=(*leaf.shape[:-1], size), dtype=leaf.dtype,
                          device=leaf.device)
         if not composite:
@@ -170,8 +203,12 @@ class AdversaryMDP(Transform):
         u = tensordict.get("action")
         obs = tensordict.get(self.obs_key)
         dims = self._dims(obs)
-        delta = adversary_delta(u.clamp(-1, 1), self.perturbation, dims, self.output_map,
-                                self.sharpness)
+        if self.output_map == "director":
+            delta = director_delta(self._victim_action(tensordict), {self.obs_key: obs},
+                                   u.clamp(-1, 1), self.perturbation, dims)
+        else:
+            delta = adversary_delta(u.clamp(-1, 1), self.perturbation, dims, self.output_map,
+                                    self.sharpness)
         perturbed = self.perturbation.apply({self.obs_key: obs}, delta, dims)[self.obs_key]
         victim_in = tensordict.select(*self.victim.in_keys, strict=False).clone(False)
         victim_in.set(self.obs_key, perturbed)
@@ -187,6 +224,17 @@ class AdversaryMDP(Transform):
             tensordict.set(DIVERGENCE_KEY, action_divergence(clean_action, action))
         tensordict.set("action", action)
         return tensordict
+
+    def _victim_action(self, tensordict: TensorDictBase):
+        """The differentiable victim on a perturbed observation (for the director map)."""
+        base = tensordict.select(*self.victim.in_keys, strict=False)
+
+        def action(perturbed: dict) -> torch.Tensor:
+            td = base.clone(False)
+            td.set(self.obs_key, perturbed[self.obs_key])
+            with set_exploration_type(ExplorationType.DETERMINISTIC):
+                return self.victim(td).get("action")
+        return action
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         reward = next_tensordict.get("reward")
@@ -230,6 +278,9 @@ class LearnedAttack(DeltaAttack):
         td.set(key, obs[key])
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             u = self.adversary(td).get("action")
+        if self.output_map == "director":
+            return director_delta(lambda perturbed: self.objective.action(flat, perturbed),
+                                  obs, u.clamp(-1, 1), self.perturbation, dims)
         return adversary_delta(u.clamp(-1, 1), self.perturbation, dims, self.output_map,
                                self.sharpness)
 
