@@ -100,7 +100,7 @@ with `torch.load(weights_only=True)`). Written by `python -m rgcrl_trl.export`; 
 (100 test episodes, test seed 123456 + seed, the attack of `recipes/config_<method>.yaml` at
 the time of export; robustness = mean over steps of Eq. 4). A `*_partial.pt` file holds the
 networks of a run that had not finished (its `state.pt`; the env steps say how far): not a
-Table II policy. `adversaries/<task>/x<budget scale>_<reward>/<victim>.pt` are learned
+Table II policy. `adversaries/<task>/x<budget scale>_<reward>[_<map>]/<victim>.pt` are learned
 adversaries (`recipes/adversary.py`, method `adversary`, trained by
 `sota-check/adversaries.py` against `models/<task>/<victim>.pt`); test a victim under one
 with `--attack learned:<file>` at the budget scale it was trained at.
