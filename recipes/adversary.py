@@ -57,7 +57,7 @@ def validate_adversary(cfg):
     p = cfg.adversary.sharpness
     if not (isinstance(p, (int, float)) and 1 <= p <= 64):
         raise ConfigError(f"adversary.sharpness={p!r} is invalid: must be a number in [1, 64]")
-    w = cfg.adversary.get("divergence_weight", 10.0)
+    w = cfg.adversary.divergence_weight
     if isinstance(w, bool) or not (isinstance(w, (int, float)) and w > 0):
         raise ConfigError(f"adversary.divergence_weight={w!r} is invalid: must be a number > 0")
     if cfg.replay.relabel_ratio != 0:
@@ -75,7 +75,7 @@ def make_adversary_envs(cfg, victim):
     envs = [make_env(cfg.env.task, seed=seed, max_episode_steps=T)
             for seed in (cfg.env.seed, eval_seed(cfg))]
     reward_fn = AdversaryReward(goal_reward_fn(envs[0]), cfg.adversary.reward,
-                                divergence_weight=float(cfg.adversary.get("divergence_weight", 10.0)))
+                                divergence_weight=float(cfg.adversary.divergence_weight))
     out = {"output_map": cfg.adversary.output_map, "sharpness": float(cfg.adversary.sharpness)}
     return (*(TransformedEnv(e, AdversaryMDP(victim, P, reward_fn=reward_fn, **out))
               for e in envs), reward_fn)
