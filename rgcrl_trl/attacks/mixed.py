@@ -80,6 +80,14 @@ class MixedAttack(Attack):
         else:
             mask = (torch.rand(n, generator=self.generator,
                                device=self.generator.device) < self.omega).to(dev)
+        self.last_blackbox = mask
+        if self.draw == "call" and n:   # one kind for the whole batch: no gather / scatter
+            b = bool(mask[0])
+            attack = self.blackbox if b else self.whitebox
+            self.last_kind = "blackbox" if b else "whitebox"
+            out = attack._attack(flat, clean_action, dims)
+            self.last_delta = attack.last_delta
+            return out
         out = {k: torch.empty_like(flat.get(k)) for k in self.obs_keys}
         delta = None
         for attack, m in ((self.blackbox, mask), (self.whitebox, ~mask)):
