@@ -8,6 +8,10 @@ from pathlib import Path
 
 from .pool import _label, pooled
 
+#: one colour per method in every figure (matplotlib's first four), so that panels compare
+METHOD_COLORS = {"td3_her": "tab:red", "sac_her": "tab:green", "rddpg_her": "tab:blue",
+                 "rgcrl": "tab:orange"}
+
 
 def _seeds(n: int) -> str:
     return f"{n} seed" if n == 1 else f"{n} seeds"
@@ -40,7 +44,8 @@ def plot_curves(groups: dict, path: Path) -> None:
                 m, s, _ = pooled(vals)
                 mean.append(m)
                 std.append(s)
-            line, = ax.plot(epochs, mean, label=f"{_label(method)} ({_seeds(len(g['curves']))})")
+            line, = ax.plot(epochs, mean, color=METHOD_COLORS.get(method),
+                            label=f"{_label(method)} ({_seeds(len(g['curves']))})")
             ax.fill_between(epochs, [m - s for m, s in zip(mean, std)],
                             [m + s for m, s in zip(mean, std)], color=line.get_color(), alpha=0.2)
         ax.set(title=task, xlabel="epoch", ylabel="success rate (clean test)", ylim=(-0.05, 1.05))
@@ -63,7 +68,7 @@ def plot_bars(rows: Sequence[dict], key: str, path: Path, ylabel: str) -> None:
         xs = [i + (j - (len(methods) - 1) / 2) * width for i in range(len(tasks))]
         vals = [by[(t, m)][key] if (t, m) in by else math.nan for t in tasks]
         errs = [by[(t, m)][f"{key}_std"] if (t, m) in by else 0.0 for t in tasks]
-        ax.bar(xs, vals, width, yerr=errs, capsize=3, label=_label(m))
+        ax.bar(xs, vals, width, yerr=errs, capsize=3, label=_label(m), color=METHOD_COLORS.get(m))
         paper = [by[(t, m)][f"paper_{key}"] if (t, m) in by else math.nan for t in tasks]
         ax.plot(xs, paper, "_", color="black", markersize=14, markeredgewidth=2,
                 label="paper (Table II)" if j == 0 else None)
@@ -77,10 +82,17 @@ def plot_bars(rows: Sequence[dict], key: str, path: Path, ylabel: str) -> None:
     plt.close(fig)
 
 
+def _standard_error(row: dict, key: str) -> float:
+    """``std / sqrt(episodes)`` of a pooled row (the std over episodes of a 0/1 success is
+    about 0.5 whatever the method, so it says nothing about the mean)."""
+    return float(row[f"{key}_std"]) / math.sqrt(max(int(row["episodes"]), 1))
+
+
 def plot_budget(rows: Sequence[dict], path: Path, *, attack: str = "", log_x: bool = False
                 ) -> None:
-    """Success (top) and robustness (bottom) against the budget multiple, per task
-    (``attack`` names the attack in the labels; ``log_x`` for multiples spanning decades)."""
+    """Success (top) and robustness (bottom) against the budget multiple, per task, with
+    standard-error bars (``attack`` names the attack in the labels; ``log_x`` for multiples
+    spanning decades)."""
     plt = _pyplot()
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     fig, axes = plt.subplots(2, len(tasks), figsize=(4.5 * len(tasks), 6), squeeze=False)
@@ -91,11 +103,12 @@ def plot_budget(rows: Sequence[dict], path: Path, *, attack: str = "", log_x: bo
             xs = [r["scale"] for r in pts]
             for row, key in enumerate(("success", "robustness")):
                 axes[row][col].errorbar(xs, [r[key] for r in pts],
-                                        yerr=[r[f"{key}_std"] for r in pts], marker="o",
-                                        capsize=3, label=_label(method))
+                                        yerr=[_standard_error(r, key) for r in pts],
+                                        marker="o", capsize=3, label=_label(method),
+                                        color=METHOD_COLORS.get(method))
         under = f"attacked: {attack}" if attack else "attacked"
         axes[0][col].set(title=task, ylabel=f"success rate ({under})", ylim=(-0.05, 1.1))
-        axes[1][col].set(xlabel="budget multiple (x delta_m, delta_a)",
+        axes[1][col].set(xlabel="budget multiple (bars: standard error)",
                          ylabel="robustness, Eq. 4 (lower is better)")
         if log_x:
             for row in range(2):
