@@ -23,7 +23,8 @@ whole HER batch; ``"desired"`` over the transitions that kept their episode's ow
 step alike, and the loss-side attack runs on those rows only. Reason: on Push most
 relabelled goals are already achieved where they are paired, f is small there, and a bound
 on the batch mean does not carry over to the test's goals (``docs/RESULTS.md``,
-``sota-check/goal_shift.py``). Experimental: not yet trained on Push.
+``sota-check/goal_shift.py``). Experimental: on Push (seed 0, 200 epochs) it lowered f but
+also clean success, 0.39 against the default's 0.70 (``docs/RESULTS.md``).
 
 The perturbed observation ``s~`` is read from the batch (key ``perturbed_observation``,
 written by a loss-side attack from :mod:`rgcrl_trl.attacks` on the HER-relabelled batch, so
