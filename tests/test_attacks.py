@@ -461,14 +461,14 @@ def test_mixed_per_call_is_exactly_the_drawn_attack():
     # as that attack alone with the same generator state
     actor, _ = small_policy()
     td = batch_td((6,))
+    settings = {"whitebox": (1, {"steps": 1, "restarts": 2}), "blackbox": (2, {"iterations": 2})}
+
+    def make(kind):
+        seed, kw = settings[kind]
+        return make_attack(kind, actor, seed=seed, delta_m=0.1, delta_a=0.1, **kw)
     for omega, alone in ((0.0, "whitebox"), (1.0, "blackbox")):
-        pair = [make_attack(k, actor, seed=s, delta_m=0.1, delta_a=0.1, **kw)
-                for k, s, kw in (("whitebox", 1, {"steps": 1, "restarts": 2}),
-                                 ("blackbox", 2, {"iterations": 2}))]
-        ref = make_attack(alone, actor, seed=1 if alone == "whitebox" else 2, delta_m=0.1,
-                          delta_a=0.1, **({"steps": 1, "restarts": 2} if alone == "whitebox"
-                                          else {"iterations": 2}))
-        m = MixedAttack(*pair, omega, seed=0)
+        ref = make(alone)
+        m = MixedAttack(make("whitebox"), make("blackbox"), omega, seed=0)
         for _ in range(2):   # the sub-attack's generator advances the same way
             got, want = m.perturb(td)["observation"], ref.perturb(td)["observation"]
             assert torch.equal(got, want)

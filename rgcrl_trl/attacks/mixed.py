@@ -102,7 +102,6 @@ class MixedAttack(Attack):
                 delta = torch.zeros(n, attack.last_delta.shape[-1], device=dev)
             delta[idx] = attack.last_delta
         self.last_delta = delta
-        self.last_blackbox = mask
         b = bool(mask.any())
         self.last_kind = "both" if b and not bool(mask.all()) else "blackbox" if b else "whitebox"
         return out
