@@ -208,6 +208,71 @@ def test_report_markdown_csv_and_figures(tmp_path):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
 
 
+def _report(tmp_path, task, methods, name):
+    """A task's report folder from fake runs (2 seeds per method)."""
+    settings = EvalSettings(budget_scales=(0.0, 1.0))
+    runs = []
+    for method, succ, rob in methods:
+        for seed in (0, 1):
+            run = Run(method, task, seed, tmp_path / f"runs_{name}")
+            fake_training(run, curve=((1, 0.1 * seed), (2, 0.5)))
+            fake_eval(run, settings, succ, rob)
+            runs.append(run)
+    return sweep.write_report(runs, tmp_path / name)
+
+
+@pytest.mark.slow
+def test_merge_puts_the_reports_of_tasks_run_apart_side_by_side(tmp_path, capsys):
+    reach = _report(tmp_path, "Reach", [("td3_her", [1.0, 1.0], [0.1, 0.1])], "reach")
+    push = _report(tmp_path, "Push", [("td3_her", [1.0, 0.0], [0.4, 0.2]),
+                                      ("rgcrl", [1.0, 1.0], [0.05, 0.03])], "push")
+    old = [{k: v for k, v in r.items() if k != "attack"}  # a report made before that column
+           for r in sweep.read_csv(reach["table2.csv"])]
+    sweep.write_csv(old, reach["table2.csv"])
+    out = tmp_path / "table2"
+    assert sweep.main(["--merge", f"{reach['table2.csv'].parent},{push['table2.csv'].parent}",
+                       "--report-dir", str(out)]) == 0
+    rows = sweep.read_csv(out / "table2.csv")
+    assert [(r["task"], r["method"], r["attack"], r["seeds"], r["seed_list"]) for r in rows] == [
+        ("Reach", "td3_her", "mixed", 2, "0 1"), ("Push", "td3_her", "mixed", 2, "0 1"),
+        ("Push", "rgcrl", "mixed", 2, "0 1")]
+    # each task's rows are its own report's, not pooled again
+    assert rows[1]["success"] == pytest.approx(0.5) and rows[1]["robustness"] == pytest.approx(0.3)
+    assert rows[1] == sweep.read_csv(push["table2.csv"])[0]
+    md = (out / "table2.md").read_text()
+    assert "| Reach | Success Rate | 1.000 ± 0.000 (0.995 ± 0.071) |  |" in md
+    assert "| Push | Success Rate | 0.500 ± 0.500 (0.845 ± 0.362) | 1.000 ± 0.000 (0.990" in md
+    curves = sweep.read_csv(out / "curves.csv")
+    assert {(r["task"], r["method"]) for r in curves} == {("Reach", "td3_her"),
+                                                           ("Push", "td3_her"), ("Push", "rgcrl")}
+    assert [r["success"] for r in curves if r["epoch"] == 1] == pytest.approx([0.05] * 3)
+    assert len(sweep.read_csv(out / "budget.csv")) == 6  # 3 (task, method) x scales 0, 1
+    for name in ("fig3_training_curves.png", "fig5_success.png", "fig6_robustness.png",
+                 "budget_sweep.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    assert "merged report" in capsys.readouterr().out
+
+
+def test_merge_refuses_what_it_cannot_combine_exactly(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for folder in (a, b):
+        folder.mkdir()
+        sweep.write_csv([{"task": "Push", "method": "rgcrl", "attack": "mixed", "seeds": 1,
+                          "seed_list": "0", "success": 1.0}], folder / "table2.csv")
+    with pytest.raises(ValueError, match=r"rgcrl on Push is in both .*a and .*b"):
+        sweep.merge_reports([a, b], tmp_path / "out")
+    with pytest.raises(ValueError, match=r"tested under 'mixed', not 'strongest'"):
+        sweep.merge_reports([a], tmp_path / "out", attack="strongest")
+    with pytest.raises(ValueError, match=r"has no table2.csv"):
+        sweep.merge_reports([tmp_path / "missing"], tmp_path / "out")
+    (b / "table2.csv").write_text("x,y\n1,2\n")
+    with pytest.raises(ValueError, match=r"no task / method column"):
+        sweep.merge_reports([b], tmp_path / "out")
+    with pytest.raises(SystemExit):  # --merge without the folder to write
+        sweep.main(["--merge", str(a)])
+    assert not (tmp_path / "out").exists()
+
+
 def test_ray_path_submits_every_step_as_a_one_cpu_task(tmp_path, monkeypatch):
     """A fake ``ray`` module records the calls; the eval task gets the train task's ref."""
     log = []

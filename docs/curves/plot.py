@@ -10,7 +10,7 @@ import json
 import sys
 from pathlib import Path
 
-from rgcrl_trl.sweep import plot_curves
+from rgcrl_trl.sweep import curve_rows, plot_curves
 
 if __name__ == "__main__":
     out, task, *runs = sys.argv[1:]
@@ -20,5 +20,5 @@ if __name__ == "__main__":
         curve = json.loads(Path(path).read_text())["curve"]
         groups[(task, method)] = {"curves": {0: [(r["epoch"], r["eval/success_rate"])
                                                  for r in curve]}}
-    plot_curves(groups, Path(out))
+    plot_curves(curve_rows(groups), Path(out))
     print(out)

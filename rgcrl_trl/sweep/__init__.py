@@ -18,7 +18,8 @@ Per run ``<out>/<method>_<task>_s<seed>``:
    test env of seed ``s`` is seeded ``--eval-seed + s``; the budget is the recipe YAML's
    ``attack`` section as it is now (``--attack-from recipe``, the default) or the
    checkpoint's own (``--attack-from checkpoint``);
-3. report: ``table2.md``, ``table2.csv``, ``budget.csv`` and the PNGs in ``--report-dir``.
+3. report: ``table2.md``, ``table2.csv``, ``budget.csv``, ``curves.csv`` and the PNGs in
+   ``--report-dir``.
    Means and stds are *pooled over seeds x episodes* (``ddof=0``), which is how Table II's
    stds read: its success stds are exactly ``sqrt(p (1 - p))``.
 
@@ -37,15 +38,19 @@ The modules, one job each:
 * :mod:`.execute`: :func:`run_command`, :func:`execute_local` (a pool of subprocesses),
   :func:`execute_ray` (Ray tasks);
 * :mod:`.pool`: :func:`pooled`, :func:`collect`, :func:`table2_rows`, :func:`budget_rows`,
-  :func:`format_table2` (markdown), :func:`write_csv`, the paper's :data:`PAPER_TABLE2`;
+  :func:`curve_rows`, :func:`format_table2` (markdown), :func:`read_csv`, :func:`write_csv`,
+  the paper's :data:`PAPER_TABLE2`;
 * :mod:`.figures`: :func:`plot_curves` (Fig. 3), :func:`plot_bars` (Fig. 5, 6),
   :func:`plot_budget`;
-* :mod:`.report`: :func:`write_report`, the report folder;
+* :mod:`.report`: :func:`write_report`, the report folder (:func:`draw_report` from its rows);
+* :mod:`.merge`: :func:`merge_reports`, one report from the reports of sweeps run apart
+  (``--merge DIR,DIR --report-dir OUT``);
 * :mod:`.cli`: the command line (:func:`build_parser`, :func:`main`); ``__main__`` runs it.
 """
 from .cli import METHODS, RESERVED, build_parser, check_overrides, main, parse_seeds
 from .execute import execute_local, execute_ray, run_command
 from .figures import plot_bars, plot_budget, plot_curves
+from .merge import merge_reports
 from .planning import (
     DEFAULT_EVAL_SEED,
     RECIPES,
@@ -64,12 +69,14 @@ from .pool import (
     PAPER_TABLE2,
     budget_rows,
     collect,
+    curve_rows,
     format_table2,
     pooled,
+    read_csv,
     table2_rows,
     write_csv,
 )
-from .report import write_report
+from .report import draw_report, write_report
 
 __all__ = [
     "DEFAULT_EVAL_SEED",
@@ -86,18 +93,22 @@ __all__ = [
     "build_parser",
     "check_overrides",
     "collect",
+    "curve_rows",
+    "draw_report",
     "execute_local",
     "execute_ray",
     "format_table2",
     "is_evaluated",
     "is_trained",
     "main",
+    "merge_reports",
     "parse_seeds",
     "plan",
     "plot_bars",
     "plot_budget",
     "plot_curves",
     "pooled",
+    "read_csv",
     "recipe_attack_section",
     "recipe_path",
     "run_command",

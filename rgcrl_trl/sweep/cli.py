@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from .execute import execute_local, execute_ray
+from .merge import merge_reports
 from .planning import DEFAULT_EVAL_SEED, EvalSettings, Run, plan, recipe_path
 from .report import write_report
 
@@ -79,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="evaluate finished runs only, never train")
     stage.add_argument("--only-report", action="store_true",
                        help="neither train nor evaluate: report what is there")
+    stage.add_argument("--merge", default=None, metavar="DIR,DIR",
+                       help="only combine the report folders of sweeps run apart (different "
+                            "tasks or methods) into --report-dir")
     p.add_argument("overrides", nargs="*", help="recipe overrides key=value, for every run")
     return p
 
@@ -110,8 +114,16 @@ def main(argv=None) -> int:
                         ("--workers", args.workers)):
             if n is not None and n <= 0:
                 raise ValueError(f"{flag} must be a positive integer, got {n}")
+        if args.merge is not None and not args.report_dir:
+            raise ValueError("--merge needs --report-dir, the folder of the combined report")
+        if args.merge is not None:
+            paths = merge_reports(_csv_list(args.merge, "merge"), args.report_dir, args.attack)
     except ValueError as err:
         parser.error(str(err))
+    if args.merge is not None:
+        print(paths["table2.md"].read_text())
+        print(f"[sweep] merged report: {', '.join(str(p) for p in paths.values())}", flush=True)
+        return 0
 
     out = Path(args.out)
     runs = [Run(m, t, s, out) for t in tasks for m in methods for s in seeds]

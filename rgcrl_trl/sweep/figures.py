@@ -6,7 +6,7 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
-from .pool import _label, pooled
+from .pool import _label
 
 #: one colour per method in every figure (matplotlib's first four), so that panels compare
 METHOD_COLORS = {"td3_her": "tab:red", "sac_her": "tab:green", "rddpg_her": "tab:blue",
@@ -28,28 +28,26 @@ def _pyplot():
     return plt
 
 
-def plot_curves(groups: dict, path: Path) -> None:
-    """Fig. 3: clean test success vs epoch, mean ± std over seeds, one panel per task."""
+def plot_curves(rows: Sequence[dict], path: Path) -> None:
+    """Fig. 3: clean test success vs epoch, mean ± std over seeds, one panel per task
+    (``rows`` as :func:`rgcrl_trl.sweep.pool.curve_rows` makes them)."""
     plt = _pyplot()
-    tasks = list(dict.fromkeys(t for t, _ in groups))
+    tasks = list(dict.fromkeys(r["task"] for r in rows)) or ["(no curve)"]
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.5), squeeze=False)
     for ax, task in zip(axes[0], tasks):
-        for (t, method), g in groups.items():
-            if t != task or not g["curves"]:
-                continue
-            epochs = sorted({e for curve in g["curves"].values() for e, _ in curve})
-            mean, std = [], []
-            for e in epochs:
-                vals = [v for curve in g["curves"].values() for ep, v in curve if ep == e]
-                m, s, _ = pooled(vals)
-                mean.append(m)
-                std.append(s)
+        for method in dict.fromkeys(r["method"] for r in rows if r["task"] == task):
+            pts = sorted((r for r in rows if r["task"] == task and r["method"] == method),
+                         key=lambda r: r["epoch"])
+            epochs = [r["epoch"] for r in pts]
+            mean = [r["success"] for r in pts]
+            std = [r["success_std"] for r in pts]
             line, = ax.plot(epochs, mean, color=METHOD_COLORS.get(method),
-                            label=f"{_label(method)} ({_seeds(len(g['curves']))})")
+                            label=f"{_label(method)} ({_seeds(max(r['seeds'] for r in pts))})")
             ax.fill_between(epochs, [m - s for m, s in zip(mean, std)],
                             [m + s for m, s in zip(mean, std)], color=line.get_color(), alpha=0.2)
         ax.set(title=task, xlabel="epoch", ylabel="success rate (clean test)", ylim=(-0.05, 1.05))
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -4,7 +4,8 @@ and CSV.
 Means and stds are *pooled over seeds x episodes* (:func:`pooled`, ``ddof=0``), which is how
 Table II's stds read: its success stds are exactly ``sqrt(p (1 - p))``. :func:`collect` reads
 the runs' eval JSONs and ``summary.json`` s; :func:`table2_rows` and :func:`budget_rows` are the
-rows of ``table2.csv`` and ``budget.csv``; :func:`format_table2` is ``table2.md``.
+rows of ``table2.csv`` and ``budget.csv``, :func:`curve_rows` those of ``curves.csv`` (Fig. 3);
+:func:`format_table2` is ``table2.md``; :func:`read_csv` reads any of them back.
 """
 from __future__ import annotations
 
@@ -119,6 +120,19 @@ def budget_rows(groups: dict) -> list[dict]:
     return rows
 
 
+def curve_rows(groups: dict) -> list[dict]:
+    """Fig. 3's points: per ``(task, method, epoch)``, the clean test success pooled over the
+    seeds whose curve has that epoch (mean, std, number of seeds)."""
+    rows = []
+    for (task, method), g in groups.items():
+        curves = g["curves"].values()
+        for epoch in sorted({e for curve in curves for e, _ in curve}):
+            mean, std, n = pooled([v for curve in curves for e, v in curve if e == epoch])
+            rows.append({"task": task, "method": method, "epoch": epoch, "seeds": n,
+                         "success": mean, "success_std": std})
+    return rows
+
+
 def _pm(mean: float, std: float) -> str:
     return "n/a" if math.isnan(mean) else f"{mean:.3f} ± {std:.3f}"
 
@@ -159,6 +173,29 @@ def format_table2(rows: Sequence[dict], attack: str = "mixed") -> str:
                      f"{_pm(r['robustness'], r['robustness_std'])} | {r['delta_m']:g} | "
                      f"{r['delta_a']:g} |")
     return "\n".join(lines) + "\n"
+
+
+#: columns :func:`read_csv` keeps as text (``seed_list`` is "0 1 2", not a number)
+_TEXT_COLUMNS = {"task", "method", "seed_list", "attack"}
+
+
+def _number(text: str):
+    try:
+        return int(text)
+    except ValueError:
+        return float(text)  # "nan" too
+
+
+def read_csv(path: Path) -> list[dict]:
+    """The rows of a ``table2.csv`` / ``budget.csv`` / ``curves.csv`` with their numbers as
+    numbers, as :func:`format_table2` and the figures take them."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    try:
+        return [{k: v if k in _TEXT_COLUMNS else _number(v) for k, v in r.items()}
+                for r in rows]
+    except ValueError as err:
+        raise ValueError(f"{path}: not a sweep report's CSV ({err})") from None
 
 
 def write_csv(rows: Sequence[dict], path: Path) -> None:
