@@ -3,7 +3,7 @@ released policy of a task against the budget multiple, under one attack.
 
     python sota-check/breakdown.py --task Reach --attack strongest --scales 1,2,4,8,16,32 --dry-run
     python sota-check/breakdown.py --task Push --attack mixed --scales 1,4,16,32,64 \
-        [--methods td3_her,rgcrl] [--seeds 0] [--episodes 20] [--out docs/breakdown]
+        [--methods td3_her,rgcrl] [--seeds 0] [--episodes 20] [--out docs/table2/breakdown]
 
 For each ``models/<task>/<method>_s<seed>.pt`` it runs the Table II protocol at every multiple
 in one evaluation (``python -m rgcrl_trl.evaluate MODEL --attack A --budget-scales S
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
     p.add_argument("--methods", default=None, help="comma-separated (default: every released one)")
     p.add_argument("--seeds", default=None, help="comma-separated (default: every released one)")
     p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--out", default="docs/breakdown")
+    p.add_argument("--out", default="docs/table2/breakdown")
     p.add_argument("--dry-run", action="store_true")
     args = p.parse_args(argv)
     if args.attack.startswith("learned:"):
@@ -95,8 +95,8 @@ def main(argv=None) -> int:
     for method, seed, path in found:
         js = out / f"{method}_s{seed}.json"
         cmd = command(path, seed, args.attack, scales, args.episodes, js)
-        if args.dry_run:
-            print(" ".join(cmd))
+        if args.dry_run:  # what a run would do: the evaluations still missing
+            print(("# done, skipped: " if js.is_file() else "") + " ".join(cmd))
             continue
         if not js.is_file():
             out.mkdir(parents=True, exist_ok=True)
