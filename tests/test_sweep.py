@@ -100,6 +100,10 @@ def test_pooled_std_is_over_seeds_times_episodes(tmp_path):
     assert row["robustness"] == pytest.approx(1.7 / 6)
     assert row["robustness_std"] == pytest.approx(math.sqrt(0.28 / 3 / 6))  # 0.1247
     assert row["paper_success"] == 0.995 and row["paper_robustness_std"] == 0.058
+    # the spread over seeds: each seed's own mean, and the std of the two means
+    assert row["success_by_seed"] == "0.75 0.5" and row["success_seed_std"] == pytest.approx(0.125)
+    assert row["robustness_by_seed"] == "0.275 0.3"
+    assert row["robustness_seed_std"] == pytest.approx(0.0125)
     # the paper's success stds are exactly the pooled Bernoulli std sqrt(p (1 - p))
     for (_, _), paper in sweep.PAPER_TABLE2.items():
         p, std = paper["success"]
@@ -192,6 +196,7 @@ def test_report_markdown_csv_and_figures(tmp_path):
     assert "|  | Robustness | 0.200 ± 0.100 (0.095 ± 0.058) | 0.020 ± 0.010 (0.003 ± 0.002) |" \
            in md
     assert "| Reach | TD3-HER | 2 (0 1) | 4 | 1.000 ± 0.000 |" in md
+    assert "| Reach | TD3-HER | 0 1 | 1 / 1 (0.000) | 0.5 / 0.5 (0.000) | 0.2 / 0.2 (0.000) |" in md
     rows = list(csv.DictReader(paths["table2.csv"].open()))
     assert [(r["method"], r["seeds"], r["episodes"]) for r in rows] == [
         ("td3_her", "2", "4"), ("rgcrl", "2", "4")]
@@ -226,7 +231,8 @@ def test_merge_puts_the_reports_of_tasks_run_apart_side_by_side(tmp_path, capsys
     reach = _report(tmp_path, "Reach", [("td3_her", [1.0, 1.0], [0.1, 0.1])], "reach")
     push = _report(tmp_path, "Push", [("td3_her", [1.0, 0.0], [0.4, 0.2]),
                                       ("rgcrl", [1.0, 1.0], [0.05, 0.03])], "push")
-    old = [{k: v for k, v in r.items() if k != "attack"}  # a report made before that column
+    old = [{k: v for k, v in r.items()  # a report made before these columns
+            if k != "attack" and "by_seed" not in k and "seed_std" not in k}
            for r in sweep.read_csv(reach["table2.csv"])]
     sweep.write_csv(old, reach["table2.csv"])
     out = tmp_path / "table2"
@@ -242,6 +248,8 @@ def test_merge_puts_the_reports_of_tasks_run_apart_side_by_side(tmp_path, capsys
     md = (out / "table2.md").read_text()
     assert "| Reach | Success Rate | 1.000 ± 0.000 (0.995 ± 0.071) |  |" in md
     assert "| Push | Success Rate | 0.500 ± 0.500 (0.845 ± 0.362) | 1.000 ± 0.000 (0.990" in md
+    assert "| Reach | TD3-HER | 0 1 | n/a | n/a | n/a |" in md
+    assert "| Push | RGCRL | 0 1 | 1 / 1 (0.000) | 1 / 1 (0.000) | 0.04 / 0.04 (0.000) |" in md
     curves = sweep.read_csv(out / "curves.csv")
     assert {(r["task"], r["method"]) for r in curves} == {("Reach", "td3_her"),
                                                            ("Push", "td3_her"), ("Push", "rgcrl")}

@@ -2,7 +2,9 @@
 and CSV.
 
 Means and stds are *pooled over seeds x episodes* (:func:`pooled`, ``ddof=0``), which is how
-Table II's stds read: its success stds are exactly ``sqrt(p (1 - p))``. :func:`collect` reads
+Table II's stds read: its success stds are exactly ``sqrt(p (1 - p))``. The spread over seeds
+is beside them: each seed's own mean (``*_by_seed``, in seed order) and the std of those means
+(``*_seed_std``), so one collapsed seed shows as itself, not only as a wider pooled std. :func:`collect` reads
 the runs' eval JSONs and ``summary.json`` s; :func:`table2_rows` and :func:`budget_rows` are the
 rows of ``table2.csv`` and ``budget.csv``, :func:`curve_rows` those of ``curves.csv`` (Fig. 3);
 :func:`format_table2` is ``table2.md``; :func:`read_csv` reads any of them back.
@@ -58,7 +60,7 @@ def collect(runs: Iterable[Run], attack: str = "mixed") -> dict:
     for run in runs:
         g = groups.setdefault((run.task, run.method), {
             "seeds": [], "clean": [], "success": [], "robustness": [], "budget": {},
-            "curves": {}, "attack_config": None})
+            "curves": {}, "attack_config": None, "by_seed": {}})
         summary = _read_json(run.summary)
         if summary.get("curve"):
             g["curves"][run.seed] = [(row["epoch"], row["eval/success_rate"])
@@ -73,6 +75,10 @@ def collect(runs: Iterable[Run], attack: str = "mixed") -> dict:
             g["success"] += nominal["successes"]
             g["robustness"] += nominal["robustness_per_episode"]
             g["attack_config"] = result.get("attack_config")
+            g["by_seed"][run.seed] = {
+                "clean_success": pooled(result["clean"]["successes"])[0],
+                "success": pooled(nominal["successes"])[0],
+                "robustness": pooled(nominal["robustness_per_episode"])[0]}
         for row in result.get("attacked", []):
             b = g["budget"].setdefault(row["scale"], {"success": [], "robustness": [],
                                                       "seeds": 0})
@@ -92,6 +98,11 @@ def table2_rows(groups: dict) -> list[dict]:
         p_success = paper.get("success", (math.nan, math.nan))
         p_robust = paper.get("robustness", (math.nan, math.nan))
         cfg = g["attack_config"] or {}
+        spread = {}
+        for key in ("clean_success", "success", "robustness"):
+            means = [g["by_seed"][seed][key] for seed in sorted(g["by_seed"])]
+            spread[f"{key}_by_seed"] = " ".join(f"{m:.4g}" for m in means)
+            spread[f"{key}_seed_std"] = pooled(means)[1]
         rows.append({
             "task": task, "method": method, "seeds": len(g["seeds"]),
             "seed_list": " ".join(str(s) for s in sorted(g["seeds"])),
@@ -102,6 +113,7 @@ def table2_rows(groups: dict) -> list[dict]:
             "paper_success": p_success[0], "paper_success_std": p_success[1],
             "paper_robustness": p_robust[0], "paper_robustness_std": p_robust[1],
             "delta_m": cfg.get("delta_m", math.nan), "delta_a": cfg.get("delta_a", math.nan),
+            **spread,
         })
     return rows
 
@@ -172,11 +184,27 @@ def format_table2(rows: Sequence[dict], attack: str = "mixed") -> str:
                      f"{_pm(r['success'], r['success_std'])} | "
                      f"{_pm(r['robustness'], r['robustness_std'])} | {r['delta_m']:g} | "
                      f"{r['delta_a']:g} |")
+    lines += ["", "Spread over seeds: each seed's mean, in seed order (std of those means).", "",
+              "| task | method | seeds | clean success | attacked success | robustness (Eq. 4) |",
+              "|" + " --- |" * 6]
+    for r in rows:
+        cells = [_by_seed(r, key) for key in ("clean_success", "success", "robustness")]
+        lines.append(f"| {r['task']} | {_label(r['method'])} | {r['seed_list']} | "
+                     + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
+def _by_seed(row: dict, key: str) -> str:
+    """``"0.45 / 0.1 (0.175)"``; "n/a" for a row from a report made before these columns."""
+    if f"{key}_by_seed" not in row:
+        return "n/a"
+    means = str(row[f"{key}_by_seed"]).split()
+    return f"{' / '.join(means)} ({row[f'{key}_seed_std']:.3f})"
+
+
 #: columns :func:`read_csv` keeps as text (``seed_list`` is "0 1 2", not a number)
-_TEXT_COLUMNS = {"task", "method", "seed_list", "attack"}
+_TEXT_COLUMNS = {"task", "method", "seed_list", "attack", "clean_success_by_seed",
+                 "success_by_seed", "robustness_by_seed"}
 
 
 def _number(text: str):
@@ -192,7 +220,7 @@ def read_csv(path: Path) -> list[dict]:
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
     try:
-        return [{k: v if k in _TEXT_COLUMNS else _number(v) for k, v in r.items()}
+        return [{k: v if k in _TEXT_COLUMNS else _number(v) for k, v in r.items() if v != ""}
                 for r in rows]
     except ValueError as err:
         raise ValueError(f"{path}: not a sweep report's CSV ({err})") from None
@@ -202,7 +230,9 @@ def write_csv(rows: Sequence[dict], path: Path) -> None:
     if not rows:
         path.write_text("")
         return
+    # every row's columns, in first-seen order: merged reports of different ages differ
+    fields = list(dict.fromkeys(k for r in rows for k in r))
     with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(fh, fieldnames=fields, restval="")
         writer.writeheader()
         writer.writerows(rows)
