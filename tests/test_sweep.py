@@ -2,6 +2,7 @@
 import csv
 import json
 import math
+import os
 import sys
 import types
 from pathlib import Path
@@ -159,6 +160,53 @@ def test_eval_uses_the_recipes_current_attack_and_redoes_a_stale_one(tmp_path):
     assert not sweep.is_evaluated(run, settings)
     assert sweep.is_evaluated(run, EvalSettings(episodes=5, budget_scales=(0.0, 1.0),
                                                 budget_episodes=2, attack_from="checkpoint"))
+
+
+def test_an_eval_saved_before_a_field_existed_counts_if_the_field_is_at_its_old_value(tmp_path):
+    """``whitebox_candidates`` came after the Push evaluations; at 1 it builds the attack they
+    ran, so they are not redone. At another value they are."""
+    settings = EvalSettings(episodes=5, budget_scales=(0.0, 1.0), budget_episodes=2)
+    run = Run("td3_her", "Reach", 0, tmp_path)
+    fake_training(run)
+    fake_eval(run, settings, [1.0], [0.1])
+    result = json.loads(run.eval_json("mixed").read_text())
+    assert result["attack_config"]["whitebox_candidates"] == 1
+    del result["attack_config"]["whitebox_candidates"]
+    run.eval_json("mixed").write_text(json.dumps(result))
+    assert sweep.is_evaluated(run, settings)
+    result["attack_config"]["blackbox_candidates"] = 256  # older still: the class default then
+    del result["attack_config"]["whitebox_restarts"]
+    run.eval_json("mixed").write_text(json.dumps(result))
+    assert not sweep.is_evaluated(run, settings)  # the recipe now draws 16, not 256
+
+
+def test_status_says_where_each_run_stands_and_the_hours_left(tmp_path):
+    from rgcrl_trl.sweep.status import RECENT_S, format_status, sweep_status
+    settings = EvalSettings(budget_scales=(1.0,))
+    now = 1_000_000.0
+    done, stopped, training, fresh, other = (Run(m, "Reach", s, tmp_path) for m, s in (
+        ("td3_her", 0), ("td3_her", 1), ("td3_her", 2), ("td3_her", 3), ("rgcrl", 0)))
+    fake_training(done)
+    fake_eval(done, settings, [1.0], [0.1])
+    for run, steps, age in ((stopped, 5000, RECENT_S + 1), (training, 10000, 5)):
+        run.dir.mkdir(parents=True)
+        progress = run.dir / "progress.json"
+        progress.write_text(json.dumps({"curve": [
+            {"epoch": 1, "env_steps": steps, "time/elapsed_s": steps / 50}]}))  # 50 steps/s
+        os.utime(progress, (now - age, now - age))
+    (stopped.dir / "state.pt").write_bytes(b"")
+    rows = sweep_status([done, stopped, training, fresh, other], settings,
+                        ["collector.epochs=4"], now=now)
+    total = 4 * 50 * 50  # epochs x episodes per epoch x episode steps
+    assert [(r["state"], r["env_steps"], r["total"]) for r in rows] == [
+        ("evaluated", total, total), ("stopped, resumable (state.pt)", 5000, total),
+        ("training", 10000, total), ("not started", 0, total), ("not started", 0, total)]
+    assert rows[1]["hours_left"] == pytest.approx((total - 5000) / 50 / 3600)
+    assert rows[3]["estimated"] and rows[3]["hours_left"] == pytest.approx(total / 50 / 3600)
+    assert rows[4]["hours_left"] is None  # no rgcrl run has a speed to go by
+    text = format_status(rows)
+    assert "| td3_her_Reach_s3 | not started | 0 / 10,000 | ~50.0 | ~0.1 |" in text
+    assert "1 run(s) without any speed to go by" in text
 
 
 def test_eval_command_falls_back_to_the_recipe_budget_for_old_checkpoints(tmp_path):

@@ -4,7 +4,7 @@ Every user of an ``attack`` section (the RGCRL recipe's loss-side attack, every 
 attacked evaluation, RDDPG-HER's adversarial batches, the Table II protocol and the sweep)
 builds its attack with :func:`attack_from_config`; :func:`make_mixed_attack` is its ``mixed``
 case, the Eq. 3 attack. Sections saved before a field existed build with the default that
-the code of that time used (noted at each ``get``).
+the code of that time used (:data:`SAVED_DEFAULTS`, filled in by :func:`complete_section`).
 """
 from __future__ import annotations
 
@@ -12,13 +12,24 @@ from collections.abc import Mapping
 
 from .factory import ATTACKS, make_attack
 
-__all__ = ["LEARNED_PREFIX", "MIXED_KEYS", "attack_from_config", "make_mixed_attack", "scaled_budget"]
+__all__ = ["LEARNED_PREFIX", "MIXED_KEYS", "SAVED_DEFAULTS", "attack_from_config",
+           "complete_section", "make_mixed_attack", "scaled_budget"]
 
 #: ``learned:<path>``: the adversary trained by ``recipes/adversary.py`` (its checkpoint)
 LEARNED_PREFIX = "learned:"
 #: the ``attack`` config fields that the mixed attack reads.
 MIXED_KEYS = ("delta_m", "delta_a", "omega", "whitebox_steps", "eta", "xi", "step_rule",
               "step_size", "blackbox_iterations", "ucb_beta")
+#: fields added after sections were first saved, and the value the code used before each
+#: existed (the black-box's class default was 256 candidates; one white-box start; no
+#: linearised vertex checked)
+SAVED_DEFAULTS = {"whitebox_restarts": 1, "whitebox_candidates": 1, "blackbox_candidates": 256}
+
+
+def complete_section(cfg_attack: Mapping) -> dict:
+    """The section with every :data:`SAVED_DEFAULTS` field it lacks, as it builds: two
+    sections that build the same attack compare equal, however old."""
+    return {**SAVED_DEFAULTS, **dict(cfg_attack)}
 
 
 def make_mixed_attack(cfg_attack: Mapping, policy, *, seed: int | None = None, out_key=None):
@@ -28,17 +39,17 @@ def make_mixed_attack(cfg_attack: Mapping, policy, *, seed: int | None = None, o
         raise ValueError(f"the attack config lacks {missing} needed by the mixed attack; "
                          f"its keys are {sorted(cfg_attack)}")
     kwargs = {} if out_key is None else {"out_keys": [out_key]}
+    cfg_attack = complete_section(cfg_attack)
     return make_attack(
         "mixed", policy, seed=seed, delta_m=cfg_attack["delta_m"], delta_a=cfg_attack["delta_a"],
         omega=cfg_attack["omega"],
         whitebox={"steps": cfg_attack["whitebox_steps"], "eta": cfg_attack["eta"],
                   "xi": cfg_attack["xi"], "step_rule": cfg_attack["step_rule"],
                   "step_size": cfg_attack["step_size"],
-                  "restarts": cfg_attack.get("whitebox_restarts", 1),
-                  "candidates": cfg_attack.get("whitebox_candidates", 1)},
+                  "restarts": cfg_attack["whitebox_restarts"],
+                  "candidates": cfg_attack["whitebox_candidates"]},
         blackbox={"iterations": cfg_attack["blackbox_iterations"], "beta": cfg_attack["ucb_beta"],
-                  # sections saved before the field existed ran with the class default, 256
-                  "n_candidates": cfg_attack.get("blackbox_candidates", 256)},
+                  "n_candidates": cfg_attack["blackbox_candidates"]},
         **kwargs)
 
 
@@ -78,7 +89,7 @@ def attack_from_config(name: str, policy, attack_cfg, *, scale: float = 1.0,
         return LearnedAttack(policy, adversary, budget["delta_m"], budget["delta_a"], seed=seed,
                              **adversary_map(adv_cfg),
                              **({} if out_key is None else {"out_keys": [out_key]}))
-    cfg = scaled_budget(attack_cfg, scale)
+    cfg = complete_section(scaled_budget(attack_cfg, scale))
     budget = {"delta_m": cfg["delta_m"], "delta_a": cfg["delta_a"]}
     out = {} if out_key is None else {"out_keys": [out_key]}
     if name == "mixed":
@@ -89,14 +100,14 @@ def attack_from_config(name: str, policy, attack_cfg, *, scale: float = 1.0,
              "step_size": cfg["step_size"]} if "whitebox_steps" in cfg else {}
     if name == "whitebox":
         return make_attack("whitebox", policy, seed=seed, xi=cfg.get("xi", 0.01),
-                           restarts=cfg.get("whitebox_restarts", 1),
-                           candidates=cfg.get("whitebox_candidates", 1), **steps, **budget, **out)
+                           restarts=cfg["whitebox_restarts"],
+                           candidates=cfg["whitebox_candidates"], **steps, **budget, **out)
     if name == "critic":
         return make_attack("critic", policy, seed=seed, critic=critic, **steps, **budget, **out)
     if name == "blackbox" and "blackbox_iterations" in cfg:
         return make_attack("blackbox", policy, seed=seed, iterations=cfg["blackbox_iterations"],
                            beta=cfg["ucb_beta"],
-                           n_candidates=cfg.get("blackbox_candidates", 256), **budget, **out)
+                           n_candidates=cfg["blackbox_candidates"], **budget, **out)
     return make_attack(name, policy, seed=seed, **budget, **out)
 
 

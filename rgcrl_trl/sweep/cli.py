@@ -11,6 +11,7 @@ from .execute import execute_local, execute_ray
 from .merge import merge_reports
 from .planning import DEFAULT_EVAL_SEED, EvalSettings, Run, plan, recipe_path
 from .report import write_report
+from .status import format_status, sweep_status
 
 #: the package docstring's first line
 DESCRIPTION = ("Sweep runner: methods x tasks x seeds -> train -> evaluate -> Table II and "
@@ -80,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="evaluate finished runs only, never train")
     stage.add_argument("--only-report", action="store_true",
                        help="neither train nor evaluate: report what is there")
+    stage.add_argument("--status", action="store_true",
+                       help="only print where each run stands: state, env steps, hours left")
     stage.add_argument("--merge", default=None, metavar="DIR,DIR",
                        help="only combine the report folders of sweeps run apart (different "
                             "tasks or methods) into --report-dir")
@@ -129,6 +132,9 @@ def main(argv=None) -> int:
     runs = [Run(m, t, s, out) for t in tasks for m in methods for s in seeds]
     settings = EvalSettings(args.attack, args.episodes, tuple(sorted(scales)),
                             args.budget_episodes, args.eval_seed, args.attack_from)
+    if args.status:
+        print(format_status(sweep_status(runs, settings, overrides)), end="")
+        return 0
     status: dict[str, int] = {}
     if not args.only_report:
         jobs, notes = plan(runs, settings, overrides, train=not args.no_train)

@@ -106,8 +106,12 @@ class EvalSettings:
 
     def matches(self, result: dict, run: Run) -> bool:
         """True if ``result`` (an eval JSON) was made with these settings for ``run``."""
+        from rgcrl_trl.attacks.config import complete_section
         same_attack = (self.attack_from != "recipe" or not self.scales()
-                       or result.get("attack_config") == recipe_attack_section(run.method))
+                       or (isinstance(result.get("attack_config"), dict)
+                           # a field added since, at the value the old code used, is the same
+                           and complete_section(result["attack_config"])
+                           == complete_section(recipe_attack_section(run.method))))
         return (result.get("attack") == self.attack
                 and result.get("episodes") == self.episodes
                 and result.get("budget_episodes") == (self.budget_episodes or self.episodes)
