@@ -443,3 +443,21 @@ def test_tiny_real_sweep_trains_evaluates_reports_and_skips_on_rerun(tmp_path, m
     monkeypatch.setattr(execute, "run_command", lambda *a: calls.append(a) or 0)
     assert sweep.main(args) == 0
     assert calls == []
+
+    # --export releases the evaluated run: a small policy file that loads, and the index
+    from rgcrl_trl.evaluate import load_policy
+    models = tmp_path / "models"
+    assert sweep.main([*args, "--export", str(models)]) == 0
+    released = models / "Reach" / "td3_her_s0.pt"
+    import torch
+    meta = torch.load(released, weights_only=True)
+    assert meta["kind"] == "policy" and meta["commit"] == summary["commit"]
+    assert meta["env_steps"] == 200 and meta["seed"] == 0
+    assert meta["evaluation"]["clean_success"] == result["clean"]["success_rate"]
+    assert meta["evaluation"]["robustness"] == result["attacked"][1]["robustness"]
+    assert "critic" not in meta and "optim" not in str(sorted(meta))
+    actor, _, _ = load_policy(released)
+    assert "| `Reach/td3_her_s0.pt` |" in (models / "README.md").read_text()
+    before = released.stat().st_mtime_ns
+    assert sweep.main([*args, "--export", str(models)]) == 0   # up to date: not rewritten
+    assert released.stat().st_mtime_ns == before

@@ -45,6 +45,8 @@ The modules, one job each:
 * :mod:`.report`: :func:`write_report`, the report folder (:func:`draw_report` from its rows);
 * :mod:`.merge`: :func:`merge_reports`, one report from the reports of sweeps run apart
   (``--merge DIR,DIR --report-dir OUT``);
+* :mod:`.release`: :func:`export_runs`, the released policies of the evaluated runs
+  (``--export DIR``);
 * :mod:`.status`: :func:`sweep_status`, where each run stands and its hours left
   (``--status``);
 * :mod:`.cli`: the command line (:func:`build_parser`, :func:`main`); ``__main__`` runs it.

@@ -10,6 +10,7 @@ from pathlib import Path
 from .execute import execute_local, execute_ray
 from .merge import merge_reports
 from .planning import DEFAULT_EVAL_SEED, EvalSettings, Run, plan, recipe_path
+from .release import export_runs
 from .report import write_report
 from .status import format_status, sweep_status
 
@@ -76,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ray", default=None, metavar="ADDRESS",
                    help="run the steps as Ray tasks: a cluster address, or 'local'")
     p.add_argument("--report-dir", default=None, help="default: <out>/report")
+    p.add_argument("--export", default=None, metavar="DIR",
+                   help="also release every evaluated run as DIR/<task>/<method>_s<seed>.pt "
+                        "and rewrite DIR/README.md (e.g. models)")
     stage = p.add_mutually_exclusive_group()
     stage.add_argument("--no-train", action="store_true",
                        help="evaluate finished runs only, never train")
@@ -151,6 +155,9 @@ def main(argv=None) -> int:
     paths = write_report(runs, report_dir, args.attack)
     print(paths["table2.md"].read_text())
     print(f"[sweep] report: {', '.join(str(p) for p in paths.values())}", flush=True)
+    if args.export:
+        for note in export_runs(runs, settings, args.export):
+            print(f"[sweep] {note}", flush=True)
     failed = {k: v for k, v in status.items() if v != 0}
     if failed:
         print(f"[sweep] failed steps (see their logs): {failed}", file=sys.stderr)
