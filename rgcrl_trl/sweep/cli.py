@@ -121,9 +121,9 @@ def main(argv=None) -> int:
                         ("--workers", args.workers)):
             if n is not None and n <= 0:
                 raise ValueError(f"{flag} must be a positive integer, got {n}")
-        if args.merge is not None and not args.report_dir:
-            raise ValueError("--merge needs --report-dir, the folder of the combined report")
         if args.merge is not None:
+            if not args.report_dir:
+                raise ValueError("--merge needs --report-dir, the folder of the combined report")
             paths = merge_reports(_csv_list(args.merge, "merge"), args.report_dir, args.attack)
     except ValueError as err:
         parser.error(str(err))

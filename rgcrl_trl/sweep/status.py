@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterable, Sequence
-from pathlib import Path
 
 from rgcrl_trl.checkpointing import STATE_FILE
 
-from .planning import EvalSettings, Run, _read_json, is_evaluated, is_trained
+from .planning import RECIPES, EvalSettings, Run, _read_json, is_evaluated, is_trained
 
 #: a run whose ``progress.json`` changed this recently (seconds) is taken to be training now
 RECENT_S = 900
@@ -23,7 +22,6 @@ def total_env_steps(run: Run, overrides: Sequence[str] = ()) -> int:
     from rgcrl_trl.config import load_config
     from rgcrl_trl.pipeline import total_frames
 
-    from .planning import RECIPES
     cfg = load_config(RECIPES / f"config_{run.method}.yaml",
                       [f"env.task={run.task}", *overrides])
     return total_frames(cfg)
@@ -32,7 +30,7 @@ def total_env_steps(run: Run, overrides: Sequence[str] = ()) -> int:
 def run_status(run: Run, settings: EvalSettings, total: int, now: float | None = None) -> dict:
     """One row: ``state``, ``env_steps``, ``total``, ``steps_per_s`` and ``hours_left``."""
     now = time.time() if now is None else now
-    progress = Path(run.dir) / "progress.json"
+    progress = run.dir / "progress.json"
     curve = _read_json(progress).get("curve") or _read_json(run.summary).get("curve") or []
     last = curve[-1] if curve else {}
     done = int(last.get("env_steps", 0))
@@ -44,9 +42,9 @@ def run_status(run: Run, settings: EvalSettings, total: int, now: float | None =
         done = max(done, total)
     elif progress.is_file() and now - progress.stat().st_mtime < RECENT_S:
         state = "training"
-    elif (Path(run.dir) / STATE_FILE).is_file():
+    elif (run.dir / STATE_FILE).is_file():
         state = f"stopped, resumable ({STATE_FILE})"
-    elif Path(run.dir).is_dir():
+    elif run.dir.is_dir():
         state = "stopped, no state.pt (retrains from scratch)"
     else:
         state = "not started"
