@@ -261,6 +261,15 @@ def test_report_markdown_csv_and_figures(tmp_path):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
 
 
+def test_figure_legends_count_each_methods_seeds():
+    """A pool with fewer seeds (or a collapsed one among them) must be visible in the legend,
+    also for rows read back from a CSV, where the counts are strings."""
+    from rgcrl_trl.sweep.figures import method_label
+    assert method_label("td3_her", [{"seeds": 3}, {"seeds": 2}]) == "TD3-HER (3 seeds)"
+    assert method_label("rgcrl", [{"seeds": "1"}]) == "RGCRL (1 seed)"
+    assert method_label("sac_her", [{"scale": 1.0}]) == "SAC-HER"
+
+
 def _report(tmp_path, task, methods, name):
     """A task's report folder from fake runs (2 seeds per method)."""
     settings = EvalSettings(budget_scales=(0.0, 1.0))

@@ -13,8 +13,13 @@ METHOD_COLORS = {"td3_her": "tab:red", "sac_her": "tab:green", "rddpg_her": "tab
                  "rgcrl": "tab:orange"}
 
 
-def _seeds(n: int) -> str:
-    return f"{n} seed" if n == 1 else f"{n} seeds"
+def method_label(method: str, pts: Sequence[dict]) -> str:
+    """A legend entry: the method's name and the most seeds any of its rows pools (rows read
+    back from a CSV hold their counts as strings); the bare name when no row counts seeds."""
+    n = max((int(float(r.get("seeds") or 0)) for r in pts), default=0)
+    if not n:
+        return _label(method)
+    return f"{_label(method)} ({n} seed{'' if n == 1 else 's'})"
 
 
 def _pyplot():
@@ -42,7 +47,7 @@ def plot_curves(rows: Sequence[dict], path: Path) -> None:
             mean = [r["success"] for r in pts]
             std = [r["success_std"] for r in pts]
             line, = ax.plot(epochs, mean, color=METHOD_COLORS.get(method),
-                            label=f"{_label(method)} ({_seeds(max(r['seeds'] for r in pts))})")
+                            label=method_label(method, pts))
             ax.fill_between(epochs, [m - s for m, s in zip(mean, std)],
                             [m + s for m, s in zip(mean, std)], color=line.get_color(), alpha=0.2)
         ax.set(title=task, xlabel="epoch", ylabel="success rate (clean test)", ylim=(-0.05, 1.05))
@@ -89,8 +94,8 @@ def _standard_error(row: dict, key: str) -> float:
 def plot_budget(rows: Sequence[dict], path: Path, *, attack: str = "", log_x: bool = False
                 ) -> None:
     """Success (top) and robustness (bottom) against the budget multiple, per task, with
-    standard-error bars (``attack`` names the attack in the labels; ``log_x`` for multiples
-    spanning decades)."""
+    standard-error bars and each method's seed count in the legend (``attack`` names the
+    attack in the labels; ``log_x`` for multiples spanning decades)."""
     plt = _pyplot()
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     fig, axes = plt.subplots(2, len(tasks), figsize=(4.5 * len(tasks), 6), squeeze=False)
@@ -99,10 +104,11 @@ def plot_budget(rows: Sequence[dict], path: Path, *, attack: str = "", log_x: bo
             pts = sorted((r for r in rows if r["task"] == task and r["method"] == method),
                          key=lambda r: r["scale"])
             xs = [r["scale"] for r in pts]
+            label = method_label(method, pts)
             for row, key in enumerate(("success", "robustness")):
                 axes[row][col].errorbar(xs, [r[key] for r in pts],
                                         yerr=[_standard_error(r, key) for r in pts],
-                                        marker="o", capsize=3, label=_label(method),
+                                        marker="o", capsize=3, label=label,
                                         color=METHOD_COLORS.get(method))
         under = f"attacked: {attack}" if attack else "attacked"
         axes[0][col].set(title=task, ylabel=f"success rate ({under})", ylim=(-0.05, 1.1))
