@@ -209,6 +209,21 @@ def test_status_says_where_each_run_stands_and_the_hours_left(tmp_path):
     assert "1 run(s) without any speed to go by" in text
 
 
+def test_status_speed_is_the_recent_one_not_the_life_average():
+    from rgcrl_trl.sweep.status import recent_speed
+    # 10 slow epochs (25 steps/s, a third job beside it), then 30 at 50 steps/s
+    curve, steps, elapsed = [], 0, 0.0
+    for epoch in range(1, 41):
+        steps += 2500
+        elapsed += 2500 / (25 if epoch <= 10 else 50)
+        curve.append({"epoch": epoch, "env_steps": steps, "time/elapsed_s": elapsed})
+    assert recent_speed(curve) == pytest.approx(50.0)
+    # a window as long as the curve: from the end of its first epoch
+    assert recent_speed(curve, epochs=40) == pytest.approx(39 * 2500 / (elapsed - 100))
+    assert recent_speed(curve[:1]) == pytest.approx(25.0)
+    assert recent_speed([]) is None
+
+
 def test_eval_command_falls_back_to_the_recipe_budget_for_old_checkpoints(tmp_path):
     settings = EvalSettings(episodes=5, budget_scales=(0.0, 1.0, 2.0), budget_episodes=2,
                             attack_from="checkpoint")

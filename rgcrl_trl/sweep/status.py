@@ -1,8 +1,9 @@
 """Where each run of a sweep stands (``python -m rgcrl_trl.sweep ... --status``): finished and
 evaluated, finished, stopped (with a ``state.pt`` to resume from), training, or not started;
 env steps done of the total the recipe and overrides ask for, and the hours left at the run's
-own measured speed (for a run not started yet: the mean speed of the same method's runs on
-the same task, marked ``~``). It reads the runs' files only: it neither trains nor evaluates.
+own recent speed (over its last ``SPEED_EPOCHS`` epochs, so that a slow stretch long ago, a
+third job beside it in an earlier session, does not weigh on the estimate; for a run not
+started yet: the mean speed of the same method's runs on the same task, marked ``~``). It reads the runs' files only: it neither trains nor evaluates.
 """
 from __future__ import annotations
 
@@ -15,6 +16,26 @@ from .planning import RECIPES, EvalSettings, Run, _read_json, is_evaluated, is_t
 
 #: a run whose ``progress.json`` changed this recently (seconds) is taken to be training now
 RECENT_S = 900
+#: the run's speed is measured over its last this many epochs (its whole life if shorter)
+SPEED_EPOCHS = 20
+
+
+def recent_speed(curve: Sequence[dict], epochs: int = SPEED_EPOCHS) -> float | None:
+    """Env steps per second of training time over the curve's last ``epochs`` points.
+
+    ``time/elapsed_s`` counts training time only (a resumed run carries it on from its
+    ``state.pt``), so the time between sessions is not in it."""
+    if not curve:
+        return None
+    last = curve[-1]
+    done, elapsed = float(last.get("env_steps", 0)), float(last.get("time/elapsed_s", 0.0))
+    if len(curve) > 1:
+        first = curve[max(0, len(curve) - 1 - epochs)]
+        steps = done - float(first.get("env_steps", 0))
+        seconds = elapsed - float(first.get("time/elapsed_s", 0.0))
+        if steps > 0 and seconds > 0:
+            return steps / seconds
+    return done / elapsed if done and elapsed > 0 else None
 
 
 def total_env_steps(run: Run, overrides: Sequence[str] = ()) -> int:
@@ -34,8 +55,7 @@ def run_status(run: Run, settings: EvalSettings, total: int, now: float | None =
     curve = _read_json(progress).get("curve") or _read_json(run.summary).get("curve") or []
     last = curve[-1] if curve else {}
     done = int(last.get("env_steps", 0))
-    elapsed = float(last.get("time/elapsed_s", 0.0))
-    speed = done / elapsed if done and elapsed > 0 else None
+    speed = recent_speed(curve)
     if is_trained(run):
         state = ("evaluated" if is_evaluated(run, settings)
                  else "trained; not evaluated with these settings")
