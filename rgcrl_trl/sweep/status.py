@@ -3,7 +3,8 @@ evaluated, finished, stopped (with a ``state.pt`` to resume from), training, or 
 env steps done of the total the recipe and overrides ask for, and the hours left at the run's
 own recent speed (over its last ``SPEED_EPOCHS`` epochs, so that a slow stretch long ago, a
 third job beside it in an earlier session, does not weigh on the estimate; for a run not
-started yet: the mean speed of the same method's runs on the same task, marked ``~``). It reads the runs' files only: it neither trains nor evaluates.
+started yet: the mean speed of the same method's runs on the same task, marked ``~``). It
+reads the runs' files only: it neither trains nor evaluates.
 """
 from __future__ import annotations
 
