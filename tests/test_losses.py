@@ -46,15 +46,27 @@ def build(env, method, *, td3_loss=GoalConditionedTD3Loss, wrap=None):
     return loss, lambda td: stepper.step(trainer, td), SoftUpdate(loss, tau=0.05)
 
 
-def assert_summaries_close(new: dict, ref: dict, rtol=1e-5):
+def assert_summaries_close(new: dict, ref: dict, rtol=1e-4):
+    """Tolerances for the same code on another CPU, not for another equation: the golden file
+    was written on one machine, and on an AMD EPYC one (session 15) the matmuls' summation
+    order gave RGCAC's losses 7e-6 relative and its actor weights' sum 4e-5 absolute (the
+    attack's gradient through the actor amplifies rounding). A changed equation moves the
+    losses by far more than 1e-4 (beta 0.012 for 0.01 moves them by 34 %). The sum of ~1e5
+    weights of mixed sign is ill-conditioned, so it is compared to 1e-4 of the weights' L2
+    norm (sqrt of the sum of squares) rather than to its own size."""
     for method in ("td3", "rgcac"):
         for k, (a, b) in enumerate(zip(new[method]["steps"], ref[method]["steps"])):
             assert set(a) == set(b), (method, k)
             for key in b:
                 assert a[key] == pytest.approx(b[key], rel=rtol, abs=1e-6), (method, k, key)
         for name, values in ref[method]["params"].items():
-            assert new[method]["params"][name] == pytest.approx(values, rel=rtol, abs=1e-6), \
-                (method, name)
+            got = new[method]["params"][name]
+            if len(values) == 2:   # [sum, sum of squares]
+                assert got[0] == pytest.approx(values[0], abs=rtol * values[1] ** 0.5), \
+                    (method, name, "sum")
+                assert got[1] == pytest.approx(values[1], rel=rtol / 10), (method, name, "sumsq")
+            else:
+                assert got == pytest.approx(values, rel=rtol, abs=1e-6), (method, name)
 
 
 def test_same_losses_and_weights_as_before_the_refactor(env):
