@@ -9,6 +9,12 @@
   restarted with ``resume=true`` continues from it, and repeats the uninterrupted run exactly
   on CPU (tested).
 * ``checkpoint.pt`` — the final state dicts (for evaluation), written once a run completes.
+* a *portable state* (:func:`without_replay`, :func:`save_portable_state`) — a ``state.pt``
+  less its replay buffer, a few MB instead of ~230 bytes per stored env step, small enough to
+  carry off a machine that may not come back (e.g. committed). A run resumed from it goes on
+  with the same weights, optimisers, counters and RNGs, but refills its buffer from empty: it
+  is not the uninterrupted run, so the drop is recorded (``"replay_dropped"``), announced on
+  resume, carried into later ``state.pt`` s and written into ``summary.json``.
 
 Every file is written to ``<name>.tmp``, fsynced, then renamed over the old one, so a kill
 during a write leaves the previous file intact; every file is read with
@@ -29,8 +35,12 @@ from rgcrl_trl.trainer_access import registered_modules, stop_requested
 
 CHECKPOINT_FORMAT = 1
 STATE_FILE = "state.pt"
+#: exit status of a recipe (and of the sweep) whose run a signal stopped, state.pt written
+STOPPED = 3
 CHECKPOINT_FILE = "checkpoint.pt"
 # fields a resumed run may change; any other difference from the saved config is refused
+#: key of a state.pt (and summary.json) listing where its run's replay buffer was dropped
+REPLAY_DROPPED = "replay_dropped"
 RESUMABLE_OVERRIDES = ("resume", "threads", "logger.progress_bar", "collector.epochs",
                        "eval.final_episodes", "checkpoint.every_epochs", "checkpoint.keep_state")
 
@@ -297,6 +307,7 @@ class RunState(TrainerHookBase):
         self.trainer: Trainer | None = None
         self.episodes = 0
         self.saves: list[dict] = []  # {"env_steps", "seconds"} of each save (fault-injection figures)
+        self.replay_dropped: list[dict] = []  # restored from a portable state (module doc)
 
     @property
     def path(self) -> Path:
@@ -314,6 +325,7 @@ class RunState(TrainerHookBase):
             "generators": {k: g.get_state() for k, g in self.generators.items()},
             "envs": {k: env_rng_state(e) for k, e in self.envs.items()},
             "wandb_id": getattr(experiment, "id", None),
+            **({REPLAY_DROPPED: self.replay_dropped} if self.replay_dropped else {}),
         }
 
     def save(self) -> None:
@@ -347,6 +359,11 @@ class RunState(TrainerHookBase):
         # (all steps done but no checkpoint.pt: killed during the final evaluation;
         # rgcrl_trl.pipeline.train then only writes the final artifacts)
         self.episodes = int(state["episodes"])
+        self.replay_dropped = list(state.get(REPLAY_DROPPED, []))
+        for drop in self.replay_dropped[-1:]:
+            print(f"[resume] {str(self.path)!r} is a portable state: its replay buffer "
+                  f"({drop['transitions']} transitions) was dropped at env step "
+                  f"{drop['env_steps']}; training goes on from an empty buffer", flush=True)
         torch.set_rng_state(state["torch_rng"])
         for name, g in self.generators.items():
             saved = state["generators"]
@@ -367,3 +384,38 @@ class RunState(TrainerHookBase):
         self.trainer = trainer
         trainer.register_op("post_steps_log", self)
         trainer.register_op("shutdown", self.on_stop)
+
+
+def without_replay(state: dict) -> dict:
+    """A portable copy of a ``state.pt`` dict: the same, with an empty replay buffer and the
+    drop appended to ``state["replay_dropped"]`` (``env_steps``, ``transitions``).
+
+    The buffer is the ``trainer["replay_buffer"]`` section of
+    :class:`rgcrl_trl.training.EpisodeReplay` (``len`` episodes); its writer restarts at 0,
+    as a fresh buffer's. Loads with any rgcrl-trl that reads ``state.pt``: that code reads
+    an empty buffer as it reads a fresh run's."""
+    if not isinstance(state, dict) or state.get("kind") != "state":
+        what = state.get("kind", "checkpoint") if isinstance(state, dict) else type(state)
+        raise ValueError(f"without_replay needs a state.pt dict (kind 'state'), got {what!r}")
+    replay = state["trainer"].get("replay_buffer")
+    if not isinstance(replay, dict) or "len" not in replay or "episodes" not in replay:
+        raise ValueError("this state.pt has no replay_buffer section of EpisodeReplay's layout "
+                         f"(trainer sections: {sorted(state['trainer'])})")
+    episodes = replay["episodes"]
+    steps = replay["batch_size"][1] if len(replay["batch_size"]) > 1 else 1
+    transitions = int(replay["len"]) * int(steps) if episodes else 0
+    empty = {**replay, "len": 0, "episodes": {}, "batch_size": [], "names": [],
+             "writer": {**replay["writer"], "_cursor": 0, "_write_count": 0}}
+    drops = [*state.get(REPLAY_DROPPED, []),
+             {"env_steps": int(state["trainer"]["state"]["collected_frames"]),
+              "transitions": transitions}]
+    return {**state, "trainer": {**state["trainer"], "replay_buffer": empty},
+            REPLAY_DROPPED: drops}
+
+
+def save_portable_state(src: str | Path, dst: str | Path) -> dict:
+    """Write :func:`without_replay` of the ``state.pt`` at ``src`` to ``dst`` (atomically);
+    returns the drop it recorded."""
+    portable = without_replay(load_checkpoint(src, kind="state"))
+    atomic_torch_save(portable, dst)
+    return portable[REPLAY_DROPPED][-1]

@@ -12,8 +12,8 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.trainers import TargetNetUpdaterHook, Trainer
 
-from rgcrl_trl.checkpointing import (CHECKPOINT_FILE, STATE_FILE, RunState, lock_run_dir,
-                                    release_run_locks, saved_wandb_id)
+from rgcrl_trl.checkpointing import (CHECKPOINT_FILE, STATE_FILE, STOPPED, RunState,
+                                    lock_run_dir, release_run_locks, saved_wandb_id)
 from rgcrl_trl.config import ConfigError
 from rgcrl_trl.envs import goal_reward_fn, make_env
 from rgcrl_trl.attacks.config import make_mixed_attack  # noqa: F401 (recipes' import)
@@ -221,7 +221,7 @@ def cli(main, argv) -> int:
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    return 0 if evaluation.final_artifacts.completed else 3
+    return 0 if evaluation.final_artifacts.completed else STOPPED
 
 
 def train(trainer) -> bool:

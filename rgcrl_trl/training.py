@@ -272,6 +272,9 @@ class FinalArtifacts(TrainerHookBase):
             "checkpoint": str(self.run_dir / "checkpoint.pt"),
             "commit": self.commit,   # the code of the process that finished the run
         }
+        dropped = getattr(getattr(self.evaluation, "run_state", None), "replay_dropped", None)
+        if dropped:   # resumed from a portable state (rgcrl_trl.checkpointing)
+            self.summary["replay_dropped"] = dropped
         atomic_write_json(self.summary, self.run_dir / "summary.json")
         self.completed = True
         if not self.keep_state:

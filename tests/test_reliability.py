@@ -1,6 +1,7 @@
 """Checkpoint / resume, signals, interrupted writes, non-finite values, bad input."""
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -377,3 +378,55 @@ def test_a_config_saved_before_a_field_was_added_resumes_at_its_old_behaviour():
     assert config_differences(saved, {"rgcac": {"beta": 0.015, "train_attack": "random"}}) == \
         ["rgcac.train_attack: None -> 'random'"]
 
+
+
+@pytest.mark.slow
+def test_a_portable_state_resumes_without_its_replay_buffer_and_says_so(tmp_path, capsys):
+    """--save-portable / --restore-portable: the state less its buffer is smaller, keeps
+    weights and counters, resumes a run on a "new machine" (its out dir gone) from an empty
+    buffer, and the drop reaches the resumed run's state.pt and summary.json. A run with a
+    state.pt of its own is never overwritten."""
+    from rgcrl_trl.checkpointing import REPLAY_DROPPED, without_replay
+    from rgcrl_trl.sweep import main as sweep
+
+    recipe = load_recipe("td3_her")
+    name = "td3_her_Reach_s0"
+    old, carry = tmp_path / "runs", tmp_path / "carry"
+    base = [*TINY, "logger.backend=none", f"logger.exp_name={name}", "checkpoint.keep_state=true"]
+    recipe.main([*base, f"logger.out_dir={old}"])
+    (old / name / "summary.json").unlink()   # an unfinished run, as the sweep sees it
+    grid = ["--methods", "td3_her", "--tasks", "Reach", "--seeds", "0"]
+    assert sweep([*grid, "--out", str(old), "--save-portable", str(carry)]) == 0
+    exact = load_checkpoint(old / name / "state.pt", kind="state")
+    portable = load_checkpoint(carry / f"{name}.pt", kind="state")
+    buffer_bytes = sum(t.numel() * t.element_size() for t in TensorDict(
+        exact["trainer"]["replay_buffer"]["episodes"], batch_size=[4]).values(True, True))
+    saved = (old / name / "state.pt").stat().st_size - (carry / f"{name}.pt").stat().st_size
+    assert saved >= 0.9 * buffer_bytes > 0
+    assert exact["trainer"]["replay_buffer"]["len"] == 4 and portable["trainer"]["replay_buffer"]["len"] == 0
+    assert portable[REPLAY_DROPPED] == [{"env_steps": 200, "transitions": 200}]
+    for key, value in exact["trainer"]["loss_module"].items():
+        assert torch.equal(portable["trainer"]["loss_module"][key], value), key
+    assert portable["trainer"]["state"] == exact["trainer"]["state"]
+
+    (old / name / "checkpoint.pt").unlink()
+    assert sweep([*grid, "--out", str(old), "--restore-portable", str(carry)]) == 0
+    assert "has its own" in capsys.readouterr().out   # the exact state.pt stays
+    assert load_checkpoint(old / name / "state.pt", kind="state")["trainer"]["replay_buffer"]["len"] == 4
+
+    shutil.rmtree(old)   # the machine is replaced: only the carried file is left
+    assert sweep([*grid, "--out", str(old), "--restore-portable", str(carry)]) == 0
+    assert "restored" in capsys.readouterr().out
+    done = recipe.main([*base, f"logger.out_dir={old}", "resume=true", "collector.epochs=3"])
+    assert "replay buffer (200 transitions) was dropped at env step 200" in capsys.readouterr().out
+    assert done.final_artifacts.completed
+    summary = json.loads((old / name / "summary.json").read_text())
+    assert summary["counters"]["collected_frames"] == 300
+    assert summary[REPLAY_DROPPED] == [{"env_steps": 200, "transitions": 200}]
+    resumed = load_checkpoint(old / name / "state.pt", kind="state")
+    assert resumed["trainer"]["replay_buffer"]["len"] == 2   # only what it collected since
+    assert resumed[REPLAY_DROPPED] == portable[REPLAY_DROPPED]
+    twice = without_replay(resumed)[REPLAY_DROPPED]
+    assert twice == [{"env_steps": 200, "transitions": 200}, {"env_steps": 300, "transitions": 100}]
+    with pytest.raises(ValueError, match="needs a state.pt dict.*'checkpoint'"):
+        without_replay(load_checkpoint(old / name / "checkpoint.pt"))

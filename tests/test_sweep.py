@@ -485,3 +485,42 @@ def test_tiny_real_sweep_trains_evaluates_reports_and_skips_on_rerun(tmp_path, m
     before = released.stat().st_mtime_ns
     assert sweep.main([*args, "--export", str(models)]) == 0   # up to date: not rewritten
     assert released.stat().st_mtime_ns == before
+
+
+def test_restore_portable_refuses_a_file_that_is_not_a_state(tmp_path, capsys):
+    """A DIR/<run>.pt that is not a state.pt is named and nothing is copied; a grid with no
+    portable state says so."""
+    import torch
+
+    carry = tmp_path / "carry"
+    carry.mkdir()
+    torch.save({"format": 1, "config": {}}, carry / "td3_her_Reach_s0.pt")  # a checkpoint
+    grid = ["--methods", "td3_her", "--tasks", "Reach", "--seeds", "0,1",
+            "--out", str(tmp_path / "runs")]
+    with pytest.raises(SystemExit) as exit_info:
+        sweep.main([*grid, "--restore-portable", str(carry)])
+    assert exit_info.value.code == 2
+    assert "td3_her_Reach_s0.pt' is not an rgcrl-trl state" in capsys.readouterr().err
+    assert not (tmp_path / "runs" / "td3_her_Reach_s0" / "state.pt").exists()
+    assert sweep.main([*grid, "--save-portable", str(carry)]) == 0
+    assert "no run of the grid to carry" in capsys.readouterr().out
+
+
+def test_a_training_stopped_by_a_signal_is_reported_as_resumable_not_failed(
+        tmp_path, monkeypatch, capsys):
+    """The recipe's exit 3 (stopped, state.pt written) is no failure: the sweep names the run
+    as resumable and exits 3 too; any other non-zero exit is still a failure (exit 1)."""
+    args = ["--methods", "td3_her", "--tasks", "Reach", "--seeds", "0,1", "--out",
+            str(tmp_path / "runs"), "--report-dir", str(tmp_path / "report")]
+    monkeypatch.setattr(execute, "run_command", lambda cmd, log, after=0: 3)
+    assert sweep.main(args) == 3
+    captured = capsys.readouterr()
+    assert ("stopped by a signal, resumable with the same command (state.pt written): "
+            "td3_her_Reach_s0, td3_her_Reach_s1") in captured.out
+    assert "failed steps" not in captured.err
+    codes = iter([3, 1])
+    monkeypatch.setattr(execute, "run_command", lambda cmd, log, after=0: next(codes))
+    assert sweep.main(args) == 1
+    captured = capsys.readouterr()
+    assert "resumable with the same command (state.pt written): td3_her_Reach_s0\n" in captured.out
+    assert "failed steps (see their logs): {'td3_her_Reach_s1.train': 1" in captured.err

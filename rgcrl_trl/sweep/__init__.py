@@ -47,6 +47,9 @@ The modules, one job each:
   (``--merge DIR,DIR --report-dir OUT``);
 * :mod:`.release`: :func:`export_runs`, the released policies of the evaluated runs
   (``--export DIR``);
+* :mod:`.portable`: :func:`save_portable`, :func:`restore_portable`, unfinished runs carried
+  to another machine without their replay buffers (``--save-portable DIR``,
+  ``--restore-portable DIR``);
 * :mod:`.status`: :func:`sweep_status`, where each run stands and its hours left
   (``--status``);
 * :mod:`.cli`: the command line (:func:`build_parser`, :func:`main`); ``__main__`` runs it.

@@ -7,9 +7,12 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from rgcrl_trl.checkpointing import STOPPED
+
 from .execute import execute_local, execute_ray
 from .merge import merge_reports
 from .planning import DEFAULT_EVAL_SEED, EvalSettings, Run, plan, recipe_path
+from .portable import restore_portable, save_portable
 from .release import export_runs
 from .report import write_report
 from .status import format_status, sweep_status
@@ -90,6 +93,13 @@ def build_parser() -> argparse.ArgumentParser:
     stage.add_argument("--merge", default=None, metavar="DIR,DIR",
                        help="only combine the report folders of sweeps run apart (different "
                             "tasks or methods) into --report-dir")
+    stage.add_argument("--save-portable", default=None, metavar="DIR",
+                       help="only write DIR/<run>.pt for every unfinished run with a state.pt: "
+                            "the state less its replay buffer, small enough to commit")
+    stage.add_argument("--restore-portable", default=None, metavar="DIR",
+                       help="only put DIR/<run>.pt back as the state.pt of each run that has "
+                            "none (on a new machine); the sweep then resumes it from an empty "
+                            "replay buffer")
     p.add_argument("overrides", nargs="*", help="recipe overrides key=value, for every run")
     return p
 
@@ -139,6 +149,15 @@ def main(argv=None) -> int:
     if args.status:
         print(format_status(sweep_status(runs, settings, overrides)), end="")
         return 0
+    if args.save_portable or args.restore_portable:
+        try:
+            notes = (save_portable(runs, args.save_portable) if args.save_portable
+                     else restore_portable(runs, args.restore_portable))
+        except ValueError as err:   # a file that is not a state.pt: named, no traceback
+            parser.error(str(err))
+        for note in notes or ["no run of the grid to carry"]:
+            print(f"[sweep] {note}", flush=True)
+        return 0
     status: dict[str, int] = {}
     if not args.only_report:
         jobs, notes = plan(runs, settings, overrides, train=not args.no_train)
@@ -158,8 +177,17 @@ def main(argv=None) -> int:
     if args.export:
         for note in export_runs(runs, settings, args.export):
             print(f"[sweep] {note}", flush=True)
-    failed = {k: v for k, v in status.items() if v != 0}
+    # a training stopped by SIGINT / SIGTERM exits STOPPED (rgcrl_trl.pipeline.cli) with its
+    # state.pt written: not a failure; its evaluation (-1, not run) waits for the resume
+    stopped = sorted(k.removesuffix(".train") for k, v in status.items()
+                     if k.endswith(".train") and v == STOPPED)
+    waiting = {f"{name}.eval" for name in stopped}
+    failed = {k: v for k, v in status.items()
+              if v != 0 and not (v == STOPPED and k.endswith(".train")) and k not in waiting}
+    if stopped:
+        print(f"[sweep] stopped by a signal, resumable with the same command (state.pt "
+              f"written): {', '.join(stopped)}", flush=True)
     if failed:
         print(f"[sweep] failed steps (see their logs): {failed}", file=sys.stderr)
         return 1
-    return 0
+    return STOPPED if stopped else 0
