@@ -38,9 +38,9 @@ STATE_FILE = "state.pt"
 #: exit status of a recipe (and of the sweep) whose run a signal stopped, state.pt written
 STOPPED = 3
 CHECKPOINT_FILE = "checkpoint.pt"
-# fields a resumed run may change; any other difference from the saved config is refused
 #: key of a state.pt (and summary.json) listing where its run's replay buffer was dropped
 REPLAY_DROPPED = "replay_dropped"
+# fields a resumed run may change; any other difference from the saved config is refused
 RESUMABLE_OVERRIDES = ("resume", "threads", "logger.progress_bar", "collector.epochs",
                        "eval.final_episodes", "checkpoint.every_epochs", "checkpoint.keep_state")
 
@@ -406,9 +406,11 @@ def without_replay(state: dict) -> dict:
     transitions = int(replay["len"]) * int(steps) if episodes else 0
     empty = {**replay, "len": 0, "episodes": {}, "batch_size": [], "names": [],
              "writer": {**replay["writer"], "_cursor": 0, "_write_count": 0}}
-    drops = [*state.get(REPLAY_DROPPED, []),
-             {"env_steps": int(state["trainer"]["state"]["collected_frames"]),
-              "transitions": transitions}]
+    drop = {"env_steps": int(state["trainer"]["state"]["collected_frames"]),
+            "transitions": transitions}
+    drops = list(state.get(REPLAY_DROPPED, []))
+    if not (transitions == 0 and drops and drops[-1]["env_steps"] == drop["env_steps"]):
+        drops.append(drop)   # (a portable state not resumed since is portable already)
     return {**state, "trainer": {**state["trainer"], "replay_buffer": empty},
             REPLAY_DROPPED: drops}
 

@@ -408,6 +408,7 @@ def test_a_portable_state_resumes_without_its_replay_buffer_and_says_so(tmp_path
     for key, value in exact["trainer"]["loss_module"].items():
         assert torch.equal(portable["trainer"]["loss_module"][key], value), key
     assert portable["trainer"]["state"] == exact["trainer"]["state"]
+    assert without_replay(portable)[REPLAY_DROPPED] == portable[REPLAY_DROPPED]  # no second drop
 
     (old / name / "checkpoint.pt").unlink()
     assert sweep([*grid, "--out", str(old), "--restore-portable", str(carry)]) == 0
