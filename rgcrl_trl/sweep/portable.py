@@ -13,12 +13,11 @@ one) or has finished is never overwritten.
 """
 from __future__ import annotations
 
-import os
-import shutil
 from collections.abc import Iterable
 from pathlib import Path
 
-from rgcrl_trl.checkpointing import STATE_FILE, load_checkpoint, save_portable_state
+from rgcrl_trl.checkpointing import (STATE_FILE, atomic_torch_save, load_checkpoint,
+                                    save_portable_state)
 
 from .planning import Run, is_trained
 
@@ -59,11 +58,8 @@ def restore_portable(runs: Iterable[Run], directory) -> list[str]:
             notes.append(f"{run.name}: has its own {dst} (with its replay buffer); "
                          f"{src} left unused")
         else:
-            load_checkpoint(src, kind="state")   # refuse anything but a state, before copying
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            tmp = dst.with_name(dst.name + ".tmp")
-            shutil.copyfile(src, tmp)
-            os.replace(tmp, dst)
+            # read once: refuses anything but a state, then written as every state.pt is
+            atomic_torch_save(load_checkpoint(src, kind="state"), dst)
             notes.append(f"{run.name}: {dst} restored from {src}; it resumes from an empty "
                          "replay buffer")
     return notes
