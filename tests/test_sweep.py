@@ -524,3 +524,61 @@ def test_a_training_stopped_by_a_signal_is_reported_as_resumable_not_failed(
     captured = capsys.readouterr()
     assert "resumable with the same command (state.pt written): td3_her_Reach_s0\n" in captured.out
     assert "failed steps (see their logs): {'td3_her_Reach_s1.train': 1" in captured.err
+
+
+def test_records_keep_finished_runs_through_a_machine_replacement(tmp_path, capsys):
+    """``--records``: finished runs keep their summary and eval JSON in DIR; with the run
+    directories gone they are reported from there (the same pooled rows), never trained
+    again, counted as done by --status; a record evaluated otherwise drops its run."""
+    import shutil
+
+    from rgcrl_trl.sweep.records import save_records, with_records
+    from rgcrl_trl.sweep.release import export_runs
+    from rgcrl_trl.sweep.status import sweep_status
+
+    settings = EvalSettings(episodes=2, budget_scales=(0.0, 1.0))
+    out, records = tmp_path / "runs", tmp_path / "records"
+    runs = [Run("td3_her", "Reach", s, out) for s in (0, 1, 2)]
+    for run, successes in zip(runs[:2], ([1.0, 0.0], [0.0, 0.0])):
+        fake_training(run)
+        fake_eval(run, settings, successes, [0.1, 0.3])
+    before = sweep.table2_rows(sweep.collect(runs))
+    notes = save_records(runs, settings, records)
+    assert [n.split(":")[0] for n in notes] == ["td3_her_Reach_s0", "td3_her_Reach_s1"]
+    for run in runs[:2]:
+        for name in ("summary.json", "eval_mixed.json"):
+            assert (records / run.name / name).read_bytes() == (run.dir / name).read_bytes()
+    assert save_records(runs, settings, records) == []   # unchanged: nothing rewritten
+    assert not (records / runs[2].name).exists()          # not finished: no record
+
+    shutil.rmtree(out)                                    # the machine is replaced
+    kept, notes = with_records(runs, settings, records)
+    assert [r.record for r in kept] == [True, True, False] and len(notes) == 2
+    assert sweep.table2_rows(sweep.collect(kept)) == before
+    jobs, notes = sweep.plan(kept, settings)
+    assert [j.run.name for j in jobs] == ["td3_her_Reach_s2"]   # only the unfinished run trains
+    assert notes[0] == f"td3_her_Reach_s0: finished and evaluated (record in {records}), skipped"
+    rows = sweep_status(kept, settings, ["collector.epochs=4"])
+    assert [r["state"] for r in rows[:2]] == [f"evaluated (record in {records})"] * 2
+    assert rows[0]["env_steps"] == rows[0]["total"] == 4 * 50 * 50
+    export = export_runs(kept, settings, tmp_path / "models")
+    assert "not exported" in export[0] and not (tmp_path / "models" / "Reach").exists()
+
+    # a record made under other settings is neither reported nor a reason to retrain
+    other = EvalSettings(episodes=3, budget_scales=(0.0, 1.0))
+    kept, notes = with_records(runs, other, records)
+    assert [r.name for r in kept] == ["td3_her_Reach_s2"]
+    assert "was evaluated with other settings" in notes[0]
+    # a run finished in --out again is taken from there, and its record updated
+    fake_training(runs[0])
+    fake_eval(runs[0], settings, [1.0, 1.0], [0.2, 0.2])
+    kept, _ = with_records(runs, settings, records)
+    assert kept[0] == runs[0] and not kept[0].record
+    assert save_records(kept, settings, records)[0].startswith("td3_her_Reach_s0: record")
+
+    grid = ["--methods", "td3_her", "--tasks", "Reach", "--seeds", "0,1,2", "--out", str(out),
+            "--episodes", "2", "--budget-scales", "0,1", "--records", str(records)]
+    assert sweep.main([*grid, "--status"]) == 0
+    text = capsys.readouterr().out
+    assert f"| td3_her_Reach_s1 | evaluated (record in {records}) |" in text
+    assert "| td3_her_Reach_s0 | evaluated |" in text

@@ -50,6 +50,9 @@ The modules, one job each:
 * :mod:`.portable`: :func:`save_portable`, :func:`restore_portable`, unfinished runs carried
   to another machine without their replay buffers (``--save-portable DIR``,
   ``--restore-portable DIR``);
+* :mod:`.records`: :func:`save_records`, :func:`with_records`, finished runs kept as their
+  ``summary.json`` and eval JSON, reported but never retrained after their run directories
+  are gone (``--records DIR``);
 * :mod:`.status`: :func:`sweep_status`, where each run stands and its hours left
   (``--status``);
 * :mod:`.cli`: the command line (:func:`build_parser`, :func:`main`); ``__main__`` runs it.

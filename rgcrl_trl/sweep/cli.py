@@ -13,6 +13,7 @@ from .execute import execute_local, execute_ray
 from .merge import merge_reports
 from .planning import DEFAULT_EVAL_SEED, EvalSettings, Run, plan, recipe_path
 from .portable import restore_portable, save_portable
+from .records import save_records, with_records
 from .release import export_runs
 from .report import write_report
 from .status import format_status, sweep_status
@@ -83,6 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--export", default=None, metavar="DIR",
                    help="also release every evaluated run as DIR/<task>/<method>_s<seed>.pt "
                         "and rewrite DIR/README.md (e.g. models)")
+    p.add_argument("--records", default=None, metavar="DIR",
+                   help="keep every finished, evaluated run's summary.json and eval JSON in "
+                        "DIR/<run>/ (small enough to commit), and take a run not finished in "
+                        "--out from its record there: reported, not trained again")
     stage = p.add_mutually_exclusive_group()
     stage.add_argument("--no-train", action="store_true",
                        help="evaluate finished runs only, never train")
@@ -146,9 +151,6 @@ def main(argv=None) -> int:
     runs = [Run(m, t, s, out) for t in tasks for m in methods for s in seeds]
     settings = EvalSettings(args.attack, args.episodes, tuple(sorted(scales)),
                             args.budget_episodes, args.eval_seed, args.attack_from)
-    if args.status:
-        print(format_status(sweep_status(runs, settings, overrides)), end="")
-        return 0
     if args.save_portable or args.restore_portable:
         try:
             notes = (save_portable(runs, args.save_portable) if args.save_portable
@@ -157,6 +159,13 @@ def main(argv=None) -> int:
             parser.error(str(err))
         for note in notes or ["no run of the grid to carry"]:
             print(f"[sweep] {note}", flush=True)
+        return 0
+    if args.records:
+        runs, notes = with_records(runs, settings, args.records)
+        for note in notes:
+            print(f"[sweep] {note}", flush=True)
+    if args.status:
+        print(format_status(sweep_status(runs, settings, overrides)), end="")
         return 0
     status: dict[str, int] = {}
     if not args.only_report:
@@ -170,6 +179,9 @@ def main(argv=None) -> int:
             status = execute_ray(jobs, settings, args.ray, workers=args.workers)
         elif jobs:
             status = execute_local(jobs, settings, workers=args.workers)
+    if args.records:  # before the report: a run finished just now is kept at once
+        for note in save_records(runs, settings, args.records):
+            print(f"[sweep] {note}", flush=True)
     report_dir = Path(args.report_dir) if args.report_dir else out / "report"
     paths = write_report(runs, report_dir, args.attack)
     print(paths["table2.md"].read_text())

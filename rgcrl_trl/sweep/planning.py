@@ -40,6 +40,9 @@ class Run:
     task: str
     seed: int
     out: Path
+    #: a finished run kept as a record (``summary.json`` and eval JSON, no checkpoint) in the
+    #: records folder ``out`` (:mod:`.records`): reported, never trained or evaluated
+    record: bool = False
 
     @property
     def name(self) -> str:
@@ -183,6 +186,9 @@ def plan(runs: Iterable[Run], settings: EvalSettings, overrides: Sequence[str] =
     """The jobs left to do, and one line per run saying what is skipped and why."""
     jobs, notes = [], []
     for run in runs:
+        if run.record:
+            notes.append(f"{run.name}: finished and evaluated (record in {run.out}), skipped")
+            continue
         steps = []
         trained = is_trained(run)
         if not trained and train:

@@ -1,9 +1,11 @@
 """Where each run of a sweep stands (``python -m rgcrl_trl.sweep ... --status``): finished and
-evaluated, finished, stopped (with a ``state.pt`` to resume from), training, or not started;
+evaluated, finished, recorded (:mod:`.records`), stopped (with a ``state.pt`` to resume from),
+training, or not started;
 env steps done of the total the recipe and overrides ask for, and the hours left at the run's
 own recent speed (over its last ``SPEED_EPOCHS`` epochs, so that a slow stretch long ago, a
 third job beside it in an earlier session, does not weigh on the estimate; for a run not
-started yet: the mean speed of the same method's runs on the same task, marked ``~``). It
+started yet: the mean speed of the same method's runs on the same task, those in ``--out``
+before any record (:mod:`.records`) trained elsewhere, marked ``~``). It
 reads the runs' files only: it neither trains nor evaluates.
 """
 from __future__ import annotations
@@ -57,7 +59,10 @@ def run_status(run: Run, settings: EvalSettings, total: int, now: float | None =
     last = curve[-1] if curve else {}
     done = int(last.get("env_steps", 0))
     speed = recent_speed(curve)
-    if is_trained(run):
+    if run.record:
+        state = f"evaluated (record in {run.out})"
+        done = max(done, total)
+    elif is_trained(run):
         state = ("evaluated" if is_evaluated(run, settings)
                  else "trained; not evaluated with these settings")
         done = max(done, total)
@@ -83,9 +88,11 @@ def sweep_status(runs: Iterable[Run], settings: EvalSettings, overrides: Sequenc
     for run, row in zip(runs, rows):
         if row["steps_per_s"] is not None:
             continue
-        peers = [r["steps_per_s"] for other, r in zip(runs, rows)
+        peers = [(other.record, r["steps_per_s"]) for other, r in zip(runs, rows)
                  if (other.method, other.task) == (run.method, run.task)
                  and r["steps_per_s"] is not None and not r["estimated"]]
+        # runs of this machine first: a record may have been trained on another, faster one
+        peers = [v for rec, v in peers if not rec] or [v for _, v in peers]
         if peers:
             speed = sum(peers) / len(peers)
             row.update(steps_per_s=speed, estimated=True,
