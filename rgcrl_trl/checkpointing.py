@@ -40,9 +40,12 @@ STOPPED = 3
 CHECKPOINT_FILE = "checkpoint.pt"
 #: key of a state.pt (and summary.json) listing where its run's replay buffer was dropped
 REPLAY_DROPPED = "replay_dropped"
-# fields a resumed run may change; any other difference from the saved config is refused
-RESUMABLE_OVERRIDES = ("resume", "threads", "logger.progress_bar", "collector.epochs",
-                       "eval.final_episodes", "checkpoint.every_epochs", "checkpoint.keep_state")
+#: fields a resumed run may change; any other difference from the saved config is refused
+#: (``logger.out_dir``: the run is found by its directory, so a run directory moved, or
+#: restored on another machine under another path, resumes from where it is now)
+RESUMABLE_OVERRIDES = ("resume", "threads", "logger.progress_bar", "logger.out_dir",
+                       "collector.epochs", "eval.final_episodes", "checkpoint.every_epochs",
+                       "checkpoint.keep_state")
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
@@ -187,16 +190,8 @@ def config_differences(saved: dict, current: dict) -> list[str]:
     old behaviour."""
     a, b = _flatten(saved), _flatten(current)
     return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b))
-            if k not in RESUMABLE_OVERRIDES and not _same_value(k, a.get(k), b.get(k))
+            if k not in RESUMABLE_OVERRIDES and a.get(k) != b.get(k)
             and not (k not in a and k in ADDED_FIELDS and b.get(k) == ADDED_FIELDS[k])]
-
-
-def _same_value(key: str, saved, current) -> bool:
-    # ``logger.out_dir`` may be given relative once and absolute the next time: the same
-    # directory is the same run
-    if key == "logger.out_dir" and isinstance(saved, str) and isinstance(current, str):
-        return Path(saved).resolve() == Path(current).resolve()
-    return saved == current
 
 
 def migrate_trainer_state(saved: dict, trainer: Trainer) -> dict:

@@ -338,13 +338,15 @@ def test_old_state_layout_is_migrated_and_unknown_gaps_are_named():
         migrate_trainer_state(old, trainer)
 
 
-def test_out_dir_given_relative_or_absolute_is_the_same_run(tmp_path, monkeypatch):
+def test_a_run_resumes_under_another_out_dir_but_not_with_other_settings():
+    """The run is found by its directory: relative or absolute, moved or restored elsewhere,
+    ``logger.out_dir`` may change on resume; a training setting may not."""
     from rgcrl_trl.checkpointing import config_differences
 
-    monkeypatch.chdir(tmp_path)
-    saved = {"logger": {"out_dir": str(tmp_path / "runs")}, "optim": {"lr_actor": 1e-3}}
+    saved = {"logger": {"out_dir": "/old/machine/runs"}, "optim": {"lr_actor": 1e-3}}
     assert config_differences(saved, {"logger": {"out_dir": "runs"}, "optim": {"lr_actor": 1e-3}}) == []
-    assert config_differences(saved, {"logger": {"out_dir": "other"}, "optim": {"lr_actor": 1e-3}})
+    assert config_differences(saved, {"logger": {"out_dir": "runs"}, "optim": {"lr_actor": 2e-3}}) \
+        == ["optim.lr_actor: 0.001 -> 0.002"]
 
 
 @pytest.mark.slow
@@ -416,12 +418,14 @@ def test_a_portable_state_resumes_without_its_replay_buffer_and_says_so(tmp_path
     assert load_checkpoint(old / name / "state.pt", kind="state")["trainer"]["replay_buffer"]["len"] == 4
 
     shutil.rmtree(old)   # the machine is replaced: only the carried file is left
+    old = tmp_path / "new_machine" / "runs"   # and the runs live under another path there
     assert sweep([*grid, "--out", str(old), "--restore-portable", str(carry)]) == 0
     assert "restored" in capsys.readouterr().out
     done = recipe.main([*base, f"logger.out_dir={old}", "resume=true", "collector.epochs=3"])
     assert "replay buffer (200 transitions) was dropped at env step 200" in capsys.readouterr().out
     assert done.final_artifacts.completed
     summary = json.loads((old / name / "summary.json").read_text())
+    assert summary["config"]["logger"]["out_dir"] == str(old)
     assert summary["counters"]["collected_frames"] == 300
     assert summary[REPLAY_DROPPED] == [{"env_steps": 200, "transitions": 200}]
     resumed = load_checkpoint(old / name / "state.pt", kind="state")
