@@ -22,6 +22,7 @@ from pathlib import Path
 
 from .planning import EvalSettings, Run, is_evaluated, is_trained
 
+
 def record_of(run: Run, directory) -> Run:
     """The recorded copy of ``run`` in the records folder ``directory``."""
     return Run(run.method, run.task, run.seed, Path(directory), record=True)
