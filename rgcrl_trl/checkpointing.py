@@ -22,6 +22,7 @@ during a write leaves the previous file intact; every file is read with
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -48,20 +49,28 @@ RESUMABLE_OVERRIDES = ("resume", "threads", "logger.progress_bar", "logger.out_d
                        "checkpoint.keep_state")
 
 
-def atomic_torch_save(obj: Any, path: str | Path) -> None:
-    """``torch.save`` to ``path.tmp``, fsync, then rename: a reader never sees a partial file."""
+@contextlib.contextmanager
+def atomic_open(path: str | Path):
+    """A binary file handle on ``path.tmp``; on success fsync, then rename to ``path``: a reader
+    never sees a partial file (on failure the tmp file is removed)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     try:
         with open(tmp, "wb") as fh:
-            torch.save(obj, fh)
+            yield fh
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def atomic_torch_save(obj: Any, path: str | Path) -> None:
+    """``torch.save`` through :func:`atomic_open`."""
+    with atomic_open(path) as fh:
+        torch.save(obj, fh)
 
 
 def atomic_write_json(obj: Any, path: str | Path) -> None:

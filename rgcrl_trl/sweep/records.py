@@ -20,6 +20,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+from rgcrl_trl.checkpointing import atomic_open
+
 from .planning import EvalSettings, Run, is_evaluated, is_trained
 
 
@@ -63,10 +65,8 @@ def save_records(runs: Sequence[Run], settings: EvalSettings, directory) -> list
                          (run.eval_json(settings.attack), rec.eval_json(settings.attack))):
             data = src.read_bytes()
             if not dst.is_file() or dst.read_bytes() != data:
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                tmp = dst.with_name(dst.name + ".tmp")
-                tmp.write_bytes(data)
-                tmp.replace(dst)  # a record is never left half-written
+                with atomic_open(dst) as fh:  # a record is never left half-written
+                    fh.write(data)
                 changed.append(dst.name)
         if changed:
             notes.append(f"{run.name}: record {rec.dir} written ({', '.join(changed)})")
