@@ -73,12 +73,10 @@ def atomic_torch_save(obj: Any, path: str | Path) -> None:
         torch.save(obj, fh)
 
 
-def atomic_write_json(obj: Any, path: str | Path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=float))
-    os.replace(tmp, path)
+def atomic_write_json(obj: Any, path: str | Path, indent: int = 2) -> None:
+    """``json.dumps`` through :func:`atomic_open` (numbers of numpy/torch as floats)."""
+    with atomic_open(path) as fh:
+        fh.write(json.dumps(obj, indent=indent, default=float).encode())
 
 
 def load_checkpoint(path: str | Path, kind: str | None = "checkpoint") -> dict:

@@ -36,7 +36,7 @@ from pathlib import Path
 import torch
 
 from rgcrl_trl.attacks.config import MIXED_KEYS, attack_from_config, scaled_budget  # noqa: F401
-from rgcrl_trl.checkpointing import load_agent, load_policy  # noqa: F401
+from rgcrl_trl.checkpointing import atomic_write_json, load_agent, load_policy  # noqa: F401
 from rgcrl_trl.protocol import (CLEAN_NAMES, DEFAULT_SEED, attack_names,  # noqa: F401
                                 evaluate_checkpoint, is_attack_name, parse_scales, summarize)
 from rgcrl_trl.rollouts import DIVERGENCE_KEY, evaluate_policy, evaluate_under_attack  # noqa: F401
@@ -109,10 +109,8 @@ def main(argv=None) -> dict:
         result["attack_source"] = str(args.attack_config)
     print(json.dumps(summarize(result)), flush=True)
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(str(args.json) + ".tmp")
-        tmp.write_text(json.dumps(result, indent=1))
-        tmp.replace(args.json)  # never leave a half-written file that a rerun would skip
+        # never leave a half-written file that a rerun would skip
+        atomic_write_json(result, args.json, indent=1)
     return result
 
 

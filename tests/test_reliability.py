@@ -13,7 +13,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from rgcrl_trl.checkpointing import atomic_torch_save, load_checkpoint
+from rgcrl_trl.checkpointing import atomic_torch_save, atomic_write_json, load_checkpoint
 from rgcrl_trl.config import ConfigError, load_config, validate, validate_rgcrl
 from rgcrl_trl.safety import NonFiniteError, NonFiniteGuard
 
@@ -122,6 +122,15 @@ def test_interrupted_write_keeps_the_previous_file(tmp_path, monkeypatch):
     monkeypatch.setattr(torch, "save", real_save)
     assert torch.equal(load_checkpoint(path, kind="state")["x"], torch.ones(3))
     assert not (tmp_path / "state.pt.tmp").exists()
+
+
+def test_failed_json_write_keeps_the_previous_file(tmp_path):
+    path = tmp_path / "progress.json"
+    atomic_write_json({"curve": [1.0]}, path)
+    with pytest.raises(TypeError):  # a value json cannot write, as float() refuses it too
+        atomic_write_json({"curve": [object()]}, path)
+    assert json.loads(path.read_text()) == {"curve": [1.0]}
+    assert not (tmp_path / "progress.json.tmp").exists()
 
 
 class _Loss(torch.nn.Module):
