@@ -582,3 +582,46 @@ def test_records_keep_finished_runs_through_a_machine_replacement(tmp_path, caps
     text = capsys.readouterr().out
     assert f"| td3_her_Reach_s1 | evaluated (record in {records}) |" in text
     assert "| td3_her_Reach_s0 | evaluated |" in text
+
+
+def test_policies_evaluates_released_files_and_trains_nothing(tmp_path, monkeypatch, capsys):
+    """``--policies DIR``: each DIR/<task>/<method>_s<seed>.pt is evaluated (the eval
+    command names the file, never a run checkpoint), a missing file is skipped with a note,
+    nothing is trained, the report pools the files' evaluations; what only a training run has
+    (overrides, --export, --records, --status) is refused."""
+    settings = EvalSettings(episodes=2, budget_scales=(0.0, 1.0))
+    models, out = tmp_path / "models", tmp_path / "runs"
+    (models / "Reach").mkdir(parents=True)
+    for seed in (0, 2):
+        (models / "Reach" / f"td3_her_s{seed}.pt").write_bytes(b"")
+    runs = [Run("td3_her", "Reach", s, out, policy=models / "Reach" / f"td3_her_s{s}.pt")
+            for s in (0, 1, 2)]
+    runner = FakeRunner(settings)
+    runner.runs = runs
+    monkeypatch.setattr(execute, "run_command", runner)
+    grid = ["--methods", "td3_her", "--tasks", "Reach", "--seeds", "0,1,2", "--out", str(out),
+            "--episodes", "2", "--budget-scales", "0,1", "--report-dir", str(tmp_path / "rep")]
+    assert sweep.main([*grid, "--policies", str(models)]) == 0
+    text = capsys.readouterr().out
+    assert f"td3_her_Reach_s1: no released policy {models / 'Reach' / 'td3_her_s1.pt'}" in text
+    assert len(runner.calls) == 2 and all("rgcrl_trl.evaluate" in c for c in runner.calls)
+    assert [c[3] for c in runner.calls] == [str(runs[0].checkpoint.resolve()),
+                                            str(runs[2].checkpoint.resolve())]
+    assert not (out / "td3_her_Reach_s0" / "checkpoint.pt").exists()
+    assert (out / "td3_her_Reach_s0" / "eval_mixed.json").is_file()
+    rows = list(csv.DictReader((tmp_path / "rep" / "table2.csv").open()))
+    assert rows[0]["seed_list"] == "0 2" and rows[0]["success_by_seed"] == "0.5 0.5"
+    assert not (tmp_path / "rep" / "fig3_training_curves.png").exists()
+    runner.calls.clear()
+    assert sweep.main([*grid, "--policies", str(models)]) == 0   # evaluated: nothing to run
+    assert runner.calls == []
+    capsys.readouterr()
+    for extra, msg in ((["--export", str(tmp_path / "m2")], "--export does not apply"),
+                       (["--records", str(tmp_path / "r")], "--records does not apply"),
+                       (["--status"], "--status does not apply"),
+                       (["collector.epochs=3"], "trains nothing"),
+                       (["--policies", str(tmp_path / "none")], "is not a folder")):
+        policies = [] if "--policies" in extra else ["--policies", str(models)]
+        with pytest.raises(SystemExit):
+            sweep.main([*grid, *policies, *extra])
+        assert msg in capsys.readouterr().err

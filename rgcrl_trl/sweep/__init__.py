@@ -26,6 +26,9 @@ Per run ``<out>/<method>_<task>_s<seed>``:
 Runs go to a local pool of ``--workers`` concurrent subprocesses, or with ``--ray ADDRESS``
 each train and evaluation is a ``ray.remote`` task of one CPU (:mod:`.execute`).
 
+With ``--policies DIR`` the runs are the released files ``DIR/<task>/<method>_s<seed>.pt``
+(``--export``'s layout): evaluated and reported, never trained (no Fig. 3).
+
 A run that stopped half-way (killed, or stopped by SIGINT/SIGTERM) and left a ``state.pt``
 is resumed (``resume=true``) rather than retrained. What it does not do: guard against a
 second process training the same run at the same time.

@@ -3,6 +3,7 @@ report (see the package's docstring and ``docs/evaluation.md``)."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -14,7 +15,7 @@ from .merge import merge_reports
 from .planning import DEFAULT_EVAL_SEED, EvalSettings, Run, plan, recipe_path
 from .portable import restore_portable, save_portable
 from .records import save_records, with_records
-from .release import export_runs
+from .release import export_runs, release_path
 from .report import write_report
 from .status import format_status, sweep_status
 
@@ -58,6 +59,24 @@ def check_overrides(overrides: Sequence[str]) -> list[str]:
     return list(overrides)
 
 
+def _check_policies(args: argparse.Namespace, overrides: Sequence[str]) -> None:
+    """``--policies`` evaluates files and trains nothing: what only a training run has is
+    refused, naming the flag."""
+    if not Path(args.policies).is_dir():
+        raise ValueError(f"--policies {args.policies!r} is not a folder (of "
+                         "<task>/<method>_s<seed>.pt files, e.g. models)")
+    for flag, given in (("--export", args.export), ("--records", args.records),
+                        ("--status", args.status), ("--merge", args.merge),
+                        ("--save-portable", args.save_portable),
+                        ("--restore-portable", args.restore_portable)):
+        if given:
+            raise ValueError(f"--policies evaluates released files, which have no training "
+                             f"run: {flag} does not apply")
+    if overrides:
+        raise ValueError(f"--policies trains nothing: the recipe overrides {list(overrides)} "
+                         "would not be used")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from rgcrl_trl.evaluate import attack_names
 
@@ -88,6 +107,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep every finished, evaluated run's summary.json and eval JSON in "
                         "DIR/<run>/ (small enough to commit), and take a run not finished in "
                         "--out from its record there: reported, not trained again")
+    p.add_argument("--policies", default=None, metavar="DIR",
+                   help="evaluate the released policies DIR/<task>/<method>_s<seed>.pt (e.g. "
+                        "models) instead of trained runs, into --out/<run>/, and report them: "
+                        "Table II from the released files, without training (no Fig. 3: the "
+                        "files hold no learning curve)")
     stage = p.add_mutually_exclusive_group()
     stage.add_argument("--no-train", action="store_true",
                        help="evaluate finished runs only, never train")
@@ -136,6 +160,8 @@ def main(argv=None) -> int:
                         ("--workers", args.workers)):
             if n is not None and n <= 0:
                 raise ValueError(f"{flag} must be a positive integer, got {n}")
+        if args.policies is not None:
+            _check_policies(args, overrides)
         if args.merge is not None:
             if not args.report_dir:
                 raise ValueError("--merge needs --report-dir, the folder of the combined report")
@@ -149,6 +175,8 @@ def main(argv=None) -> int:
 
     out = Path(args.out)
     runs = [Run(m, t, s, out) for t in tasks for m in methods for s in seeds]
+    if args.policies is not None:
+        runs = [dataclasses.replace(r, policy=release_path(r, args.policies)) for r in runs]
     settings = EvalSettings(args.attack, args.episodes, tuple(sorted(scales)),
                             args.budget_episodes, args.eval_seed, args.attack_from)
     if args.save_portable or args.restore_portable:

@@ -43,6 +43,9 @@ class Run:
     #: a finished run kept as a record (``summary.json`` and eval JSON, no checkpoint) in the
     #: records folder ``out`` (:mod:`.records`): reported, never trained or evaluated
     record: bool = False
+    #: a released policy file (``--policies``, :func:`.release.release_path`) evaluated in
+    #: place of the run's checkpoint: never trained; its eval JSON goes to ``dir`` as usual
+    policy: Path | None = None
 
     @property
     def name(self) -> str:
@@ -58,7 +61,7 @@ class Run:
 
     @property
     def checkpoint(self) -> Path:
-        return self.dir / "checkpoint.pt"
+        return Path(self.policy) if self.policy is not None else self.dir / "checkpoint.pt"
 
     def eval_json(self, attack: str) -> Path:
         return self.dir / f"eval_{attack}.json"
@@ -165,7 +168,10 @@ def _read_json(path: Path) -> dict:
 
 
 def is_trained(run: Run) -> bool:
-    """A run is finished when the recipe wrote its ``summary.json`` (after the checkpoint)."""
+    """A run is finished when the recipe wrote its ``summary.json`` (after the checkpoint);
+    a released policy (``run.policy``) when its file is there."""
+    if run.policy is not None:
+        return run.checkpoint.is_file()
     return run.summary.is_file() and run.checkpoint.is_file()
 
 
@@ -191,6 +197,9 @@ def plan(runs: Iterable[Run], settings: EvalSettings, overrides: Sequence[str] =
             continue
         steps = []
         trained = is_trained(run)
+        if run.policy is not None and not trained:
+            notes.append(f"{run.name}: no released policy {run.checkpoint}, skipped")
+            continue
         if not trained and train:
             if (run.dir / STATE_FILE).is_file():
                 notes.append(f"{run.name}: unfinished, resuming from its {STATE_FILE}")
