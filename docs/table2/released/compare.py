@@ -1,0 +1,50 @@
+"""Each released policy's re-evaluation (``sweep --policies``, in ``runs/``) against the
+evaluation it was released with: the Table II figures in the file's metadata and, where the run
+has a record (``docs/runs/<run>/eval_mixed.json``), episode by episode.
+
+    python docs/table2/released/compare.py [--runs docs/table2/released/runs] [--models models]
+        [--records docs/runs]
+
+Prints one markdown row per policy: clean success, attacked success and f (Eq. 4) at the
+budget, as released / re-evaluated, and how many of the test episodes changed outcome.
+"""
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    here = Path(__file__).resolve().parent
+    p.add_argument("--runs", default=str(here / "runs"))
+    p.add_argument("--models", default="models")
+    p.add_argument("--records", default="docs/runs")
+    args = p.parse_args()
+    print("| policy | trained at | clean (released / now) | attacked | f | episodes changed "
+          "(clean, attacked) | f per episode identical |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for path in sorted(Path(args.runs).glob("*/eval_mixed.json")):
+        method, task, seed = path.parent.name.rsplit("_", 2)
+        meta = torch.load(Path(args.models) / task / f"{method}_{seed}.pt", weights_only=True)
+        old, new = meta["evaluation"], json.loads(path.read_text())
+        at1 = next(a for a in new["attacked"] if a["scale"] == 1.0)
+        changed, same_f = "-", "-"
+        record = Path(args.records) / path.parent.name / "eval_mixed.json"
+        if record.is_file():
+            rec = json.loads(record.read_text())
+            rec1 = next(a for a in rec["attacked"] if a["scale"] == 1.0)
+            flips = [sum(x != y for x, y in zip(a, b)) for a, b in
+                     ((rec["clean"]["successes"], new["clean"]["successes"]),
+                      (rec1["successes"], at1["successes"]))]
+            changed = f"{flips[0]}, {flips[1]}"
+            same_f = "yes" if rec1["robustness_per_episode"] == at1["robustness_per_episode"] else "no"
+        print(f"| {task}/{method}_{seed} | `{meta['commit']}` "
+              f"| {old['clean_success']:.2f} / {new['clean']['success_rate']:.2f} "
+              f"| {old['attacked_success']:.2f} / {at1['success_rate']:.2f} "
+              f"| {old['robustness']:.4f} / {at1['robustness']:.4f} | {changed} | {same_f} |")
+
+
+if __name__ == "__main__":
+    main()
