@@ -14,6 +14,8 @@ from pathlib import Path
 
 import torch
 
+from rgcrl_trl.export import policy_summary
+
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -28,22 +30,25 @@ def main() -> None:
     for path in sorted(Path(args.runs).glob("*/eval_mixed.json")):
         method, task, seed = path.parent.name.rsplit("_", 2)
         meta = torch.load(Path(args.models) / task / f"{method}_{seed}.pt", weights_only=True)
-        old, new = meta["evaluation"], json.loads(path.read_text())
-        at1 = next(a for a in new["attacked"] if a["scale"] == 1.0)
+        result = json.loads(path.read_text())
+        # the figures a release records (export.policy_summary), of the file and of now
+        old, new = meta["evaluation"], policy_summary(result)
+        at1 = next(a for a in result["attacked"] if a["scale"] == 1.0)
         changed, same_f = "-", "-"
         record = Path(args.records) / path.parent.name / "eval_mixed.json"
         if record.is_file():
             rec = json.loads(record.read_text())
             rec1 = next(a for a in rec["attacked"] if a["scale"] == 1.0)
             flips = [sum(x != y for x, y in zip(a, b)) for a, b in
-                     ((rec["clean"]["successes"], new["clean"]["successes"]),
+                     ((rec["clean"]["successes"], result["clean"]["successes"]),
                       (rec1["successes"], at1["successes"]))]
             changed = f"{flips[0]}, {flips[1]}"
             same_f = "yes" if rec1["robustness_per_episode"] == at1["robustness_per_episode"] else "no"
         print(f"| {task}/{method}_{seed} | `{meta['commit']}` "
-              f"| {old['clean_success']:.2f} / {new['clean']['success_rate']:.2f} "
-              f"| {old['attacked_success']:.2f} / {at1['success_rate']:.2f} "
-              f"| {old['robustness']:.4f} / {at1['robustness']:.4f} | {changed} | {same_f} |")
+              + "".join(f"| {old[k]:{fmt}} / {new[k]:{fmt}} " for k, fmt in
+                        (("clean_success", ".2f"), ("attacked_success", ".2f"),
+                         ("robustness", ".4f")))
+              + f"| {changed} | {same_f} |")
 
 
 if __name__ == "__main__":
