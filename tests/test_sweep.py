@@ -321,6 +321,8 @@ def test_merge_puts_the_reports_of_tasks_run_apart_side_by_side(tmp_path, capsys
     assert "| Reach | Success Rate | 1.000 ± 0.000 (0.995 ± 0.071) |  |" in md
     assert "| Push | Success Rate | 0.500 ± 0.500 (0.845 ± 0.362) | 1.000 ± 0.000 (0.990" in md
     assert "| Reach | TD3-HER | 0 1 | n/a | n/a | n/a |" in md
+    assert "n/a: the Reach rows come from a report made before the per-seed columns" in md
+    assert "n/a" not in push["table2.md"].read_text()  # a report of today has every column
     assert "| Push | RGCRL | 0 1 | 1 / 1 (0.000) | 1 / 1 (0.000) | 0.04 / 0.04 (0.000) |" in md
     curves = sweep.read_csv(out / "curves.csv")
     assert {(r["task"], r["method"]) for r in curves} == {("Reach", "td3_her"),

@@ -191,6 +191,11 @@ def format_table2(rows: Sequence[dict], attack: str = "mixed") -> str:
         cells = [_by_seed(r, key) for key in ("clean_success", "success", "robustness")]
         lines.append(f"| {r['task']} | {_label(r['method'])} | {r['seed_list']} | "
                      + " | ".join(cells) + " |")
+    old = sorted({r["task"] for r in rows if "success_by_seed" not in r})
+    if old:
+        lines += ["", f"n/a: the {', '.join(old)} rows come from a report made before the "
+                  "per-seed columns; `--only-report` on their runs gives them (from the runs' "
+                  "eval JSONs), or `--policies` from the released files."]
     return "\n".join(lines) + "\n"
 
 
