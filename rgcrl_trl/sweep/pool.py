@@ -187,11 +187,13 @@ def format_table2(rows: Sequence[dict], attack: str = "mixed") -> str:
     lines += ["", "Spread over seeds: each seed's mean, in seed order (std of those means).", "",
               "| task | method | seeds | clean success | attacked success | robustness (Eq. 4) |",
               "|" + " --- |" * 6]
+    old = []  # tasks whose rows come from a report without the per-seed columns
     for r in rows:
         cells = [_by_seed(r, key) for key in ("clean_success", "success", "robustness")]
         lines.append(f"| {r['task']} | {_label(r['method'])} | {r['seed_list']} | "
                      + " | ".join(cells) + " |")
-    old = sorted({r["task"] for r in rows if "success_by_seed" not in r})
+        if "n/a" in cells and r["task"] not in old:
+            old.append(r["task"])
     if old:
         lines += ["", f"n/a: the {', '.join(old)} rows come from a report made before the "
                   "per-seed columns; `--only-report` on their runs gives them (from the runs' "
