@@ -39,7 +39,8 @@ from rgcrl_trl.attacks.config import MIXED_KEYS, attack_from_config, scaled_budg
 from rgcrl_trl.checkpointing import atomic_write_json
 from rgcrl_trl.checkpointing import load_agent, load_policy  # noqa: F401
 from rgcrl_trl.protocol import (CLEAN_NAMES, DEFAULT_SEED, attack_names,  # noqa: F401
-                                evaluate_checkpoint, is_attack_name, parse_scales, summarize)
+                                attacked_at, evaluate_checkpoint, is_attack_name, parse_scales,
+                                summarize)
 from rgcrl_trl.rollouts import DIVERGENCE_KEY, evaluate_policy, evaluate_under_attack  # noqa: F401
 
 

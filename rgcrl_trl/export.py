@@ -25,6 +25,7 @@ from pathlib import Path
 
 from rgcrl_trl.checkpointing import (CHECKPOINT_FORMAT, atomic_torch_save,
                                      load_policy_weights)
+from rgcrl_trl.protocol import attacked_at
 
 __all__ = ["export_policy", "code_commit", "policy_summary", "write_index"]
 
@@ -55,7 +56,7 @@ def _method(config: dict) -> str:
 
 def policy_summary(result: dict) -> dict:
     """Table II figures of an evaluation JSON (``rgcrl_trl.evaluate --json``), scale 1."""
-    row = next((r for r in result.get("attacked", []) if r.get("scale") == 1.0), None)
+    row = attacked_at(result, 1.0)
     out = {"test_episodes": result.get("episodes"), "test_seed": result.get("seed"),
            "clean_success": result["clean"]["success_rate"]}
     if row is not None:

@@ -145,6 +145,11 @@ def evaluate_checkpoint(checkpoint, *, attack: str = "mixed", budget_scales=(1.0
     return result
 
 
+def attacked_at(result: dict, scale: float = 1.0) -> dict | None:
+    """The row of ``result["attacked"]`` at ``scale`` times the budget (1: Table II's), or None."""
+    return next((r for r in result.get("attacked", []) if r.get("scale") == scale), None)
+
+
 def summarize(result: dict) -> dict:
     """``result`` of :func:`evaluate_checkpoint` without its per-episode lists."""
     lists = ("successes", "robustness_per_episode")

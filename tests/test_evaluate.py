@@ -9,8 +9,9 @@ from tensordict.nn import TensorDictModule
 
 from rgcrl_trl.config import load_config
 from rgcrl_trl.envs import make_env
-from rgcrl_trl.evaluate import (attack_from_config, evaluate_checkpoint, evaluate_policy,
-                                evaluate_under_attack, load_policy, main, parse_scales)
+from rgcrl_trl.evaluate import (attack_from_config, attacked_at, evaluate_checkpoint,
+                                evaluate_policy, evaluate_under_attack, load_policy, main,
+                                parse_scales)
 from rgcrl_trl.models import make_actor_critic
 from rgcrl_trl.training import CHECKPOINT_FORMAT, cfg_to_dict
 
@@ -141,6 +142,8 @@ def test_cli_writes_clean_and_per_scale_results(checkpoint, tmp_path, capsys):
         assert len(r["successes"]) == len(r["robustness_per_episode"]) == r["episodes"]
         assert r["robustness"] == pytest.approx(sum(r["robustness_per_episode"]) / r["episodes"])
     assert "successes" not in capsys.readouterr().out  # the printed summary is short
+    assert attacked_at(result) is rows[1.0] and attacked_at(result, 2.0) is rows[2.0]
+    assert attacked_at(result, 4.0) is None and attacked_at({"clean": {}}) is None
 
 
 def test_cli_clean_only_by_default(checkpoint):

@@ -14,6 +14,8 @@ from collections import defaultdict
 from math import comb
 from pathlib import Path
 
+from rgcrl_trl.evaluate import attacked_at
+
 
 def sign_test(lost: int, gained: int) -> float:
     """Exact two-sided binomial test of lost vs gained at p = 1/2."""
@@ -38,7 +40,9 @@ def main() -> None:
     for path in files:
         result = json.loads(path.read_text())
         clean = result["clean"]["successes"]
-        attacked = next(a for a in result["attacked"] if a["scale"] == 1.0)["successes"]
+        attacked = (attacked_at(result, 1.0) or {}).get("successes")
+        if attacked is None:
+            raise SystemExit(f"{path}: no attacked test at the budget (scale 1)")
         if len(clean) != len(attacked):
             raise SystemExit(f"{path}: {len(clean)} clean episodes, {len(attacked)} attacked")
         lost = sum(1 for c, a in zip(clean, attacked) if c and not a)

@@ -16,6 +16,8 @@ import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+from rgcrl_trl.protocol import attacked_at
+
 from .planning import Run, _read_json
 
 LABELS = {"td3_her": "TD3-HER", "sac_her": "SAC-HER", "rddpg_her": "RDDPG-HER", "rgcrl": "RGCRL"}
@@ -47,10 +49,6 @@ def pooled(values: Sequence[float]) -> tuple[float, float, int]:
     return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / n), n
 
 
-def _attacked_at(result: dict, scale: float) -> dict | None:
-    return next((r for r in result.get("attacked", []) if r["scale"] == scale), None)
-
-
 def collect(runs: Iterable[Run], attack: str = "mixed") -> dict:
     """Per ``(task, method)``: seeds, pooled per-episode lists, budget curve, training curves.
 
@@ -70,7 +68,7 @@ def collect(runs: Iterable[Run], attack: str = "mixed") -> dict:
             continue
         g["seeds"].append(run.seed)
         g["clean"] += result["clean"]["successes"]
-        nominal = _attacked_at(result, 1.0)
+        nominal = attacked_at(result, 1.0)
         if nominal is not None:
             g["success"] += nominal["successes"]
             g["robustness"] += nominal["robustness_per_episode"]

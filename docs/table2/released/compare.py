@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+from rgcrl_trl.evaluate import attacked_at
 from rgcrl_trl.export import policy_summary
 
 
@@ -33,12 +34,12 @@ def main() -> None:
         result = json.loads(path.read_text())
         # the figures a release records (export.policy_summary), of the file and of now
         old, new = meta["evaluation"], policy_summary(result)
-        at1 = next(a for a in result["attacked"] if a["scale"] == 1.0)
+        at1 = attacked_at(result, 1.0)
         changed, same_f = "-", "-"
         record = Path(args.records) / path.parent.name / "eval_mixed.json"
         if record.is_file():
             rec = json.loads(record.read_text())
-            rec1 = next(a for a in rec["attacked"] if a["scale"] == 1.0)
+            rec1 = attacked_at(rec, 1.0)
             flips = [sum(x != y for x, y in zip(a, b)) for a, b in
                      ((rec["clean"]["successes"], result["clean"]["successes"]),
                       (rec1["successes"], at1["successes"]))]
