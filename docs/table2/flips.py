@@ -25,12 +25,12 @@ def sign_test(lost: int, gained: int) -> float:
     return min(1.0, 2 * sum(comb(n, i) for i in range(k, n + 1)) / 2 ** n)
 
 
-def main() -> None:
+def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--records", default="docs/runs")
     p.add_argument("--task", default="Push")
     p.add_argument("--attack", default="mixed")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     files = sorted(Path(args.records).glob(f"*_{args.task}_s*/eval_{args.attack}.json"))
     if not files:
         raise SystemExit(f"no {args.records}/*_{args.task}_s*/eval_{args.attack}.json")

@@ -1,0 +1,56 @@
+"""The scripts under docs/ that turn committed records into the figures of docs/RESULTS.md."""
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def script(relpath):
+    path = ROOT / relpath
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_sign_test_is_the_exact_two_sided_binomial():
+    flips = script("docs/table2/flips.py")
+    assert flips.sign_test(0, 0) == 1.0
+    assert flips.sign_test(5, 0) == pytest.approx(2 / 32)       # 2 * 0.5 ** 5
+    assert flips.sign_test(16, 10) == pytest.approx(0.3269, abs=1e-4)  # scipy.stats.binomtest
+    assert flips.sign_test(10, 16) == flips.sign_test(16, 10)
+    assert flips.sign_test(3, 3) == 1.0                          # capped, not 2 * P(X >= 3)
+
+
+def _record(root, run, clean, attacked, scale=1.0):
+    d = root / run
+    d.mkdir(parents=True)
+    (d / "eval_mixed.json").write_text(json.dumps(
+        {"clean": {"successes": clean},
+         "attacked": [{"scale": 0.0, "successes": clean},
+                      {"scale": scale, "successes": attacked}]}))
+
+
+def test_flips_counts_each_episode_pair_and_pools_per_method(tmp_path, capsys):
+    flips = script("docs/table2/flips.py")
+    _record(tmp_path, "rgcrl_Push_s0", [1, 1, 0, 1], [0, 1, 1, 0])   # lost 2, gained 1
+    _record(tmp_path, "rgcrl_Push_s1", [1, 0], [0, 0])               # lost 1
+    _record(tmp_path, "td3_her_Push_s0", [0, 1], [0, 1])             # none
+    flips.main(["--records", str(tmp_path)])
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:6]]
+            for line in capsys.readouterr().out.splitlines()[2:]}
+    assert rows["rgcrl_Push_s0"] == ["4", "2", "1", "1.00"]
+    assert rows["**rgcrl, pooled**"] == ["6", "3", "1", f"{flips.sign_test(3, 1):.2f}"]
+    assert rows["**td3_her, pooled**"] == ["2", "0", "0", "1.00"]
+
+
+def test_flips_rejects_a_record_without_the_budget_row(tmp_path):
+    flips = script("docs/table2/flips.py")
+    _record(tmp_path, "rgcrl_Push_s0", [1, 0], [1, 0], scale=2.0)
+    with pytest.raises(SystemExit, match="no attacked test at the budget"):
+        flips.main(["--records", str(tmp_path)])
+    with pytest.raises(SystemExit, match="no .*_Reach_s"):
+        flips.main(["--records", str(tmp_path), "--task", "Reach"])
