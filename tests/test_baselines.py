@@ -1,7 +1,6 @@
 """Baselines' own pieces: the SAC actor and its loss wiring, RDDPG's adversarial batches."""
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
@@ -15,6 +14,7 @@ from rgcrl_trl.attacks import PolicyDivergence, make_attack
 from rgcrl_trl.config import ConfigError, load_config
 from rgcrl_trl.models import make_actor_critic, make_sac_actor
 from rgcrl_trl.objectives.rddpg import AdversarialObservations
+from test_recipes import load_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 OBS, GOAL = 5, 3
@@ -39,13 +39,6 @@ def batch(n=64, scale=1.0, seed=0):
                  "done": torch.zeros(n, 1, dtype=torch.bool),
                  "terminated": torch.zeros(n, 1, dtype=torch.bool)},
     }, [n])
-
-
-def load_recipe(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "recipes" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 # --------------------------------------------------------------------------- SAC actor

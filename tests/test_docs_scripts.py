@@ -1,19 +1,16 @@
 """The scripts under docs/ that turn committed records into the figures of docs/RESULTS.md."""
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
+from test_recipes import load_module
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def script(relpath):
-    path = ROOT / relpath
-    spec = importlib.util.spec_from_file_location(path.stem, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_module(ROOT / relpath)
 
 
 def test_sign_test_is_the_exact_two_sided_binomial():

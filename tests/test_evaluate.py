@@ -242,16 +242,13 @@ def test_recipe_evaluation_depends_on_the_weights_and_test_seed_only():
 
 def _tiny_checkpoint(tmp_path, method: str):
     """A real recipe checkpoint of ``method`` from the tiniest run (tests/test_recipes.py)."""
-    import importlib.util
+    from test_recipes import load_recipe
 
     tiny = ["collector.epochs=1", "collector.episodes_per_epoch=1", "collector.learning_steps=2",
             "eval.final_episodes=1", "eval.episodes=1", "replay.batch_size=16",
             "logger.backend=none", "eval.attacked=false", "logger.progress_bar=false",
             f"logger.out_dir={tmp_path}", f"logger.exp_name={method}"]
-    spec = importlib.util.spec_from_file_location(method, ROOT / "recipes" / f"{method}.py")
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
-    recipe.main(tiny)
+    load_recipe(method).main(tiny)
     return tmp_path / method / "checkpoint.pt"
 
 

@@ -16,11 +16,17 @@ TINY = ["collector.epochs=2", "collector.episodes_per_epoch=2", "collector.learn
         "eval.episodes=1", "replay.batch_size=32", "logger.progress_bar=false", "threads=1"]
 
 
-def load_recipe(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "recipes" / f"{name}.py")
+def load_module(path):
+    """A script that is not a package module (a recipe, a sota-check or docs script), by path."""
+    path = Path(path)
+    spec = importlib.util.spec_from_file_location(path.stem, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def load_recipe(name):
+    return load_module(ROOT / "recipes" / f"{name}.py")
 
 
 @pytest.mark.slow

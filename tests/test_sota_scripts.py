@@ -1,19 +1,15 @@
 """The sota-check scripts' fast parts: the ablation variants' configs, the audit's table."""
-import importlib.util
 from pathlib import Path
 
 from rgcrl_trl.config import load_config, validate_rgcrl
-from test_recipes import load_recipe
+from test_recipes import load_module, load_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 RGCRL_CFG = ROOT / "recipes" / "config_rgcrl.yaml"
 
 
 def script(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "sota-check" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_module(ROOT / "sota-check" / f"{name}.py")
 
 
 def test_every_ablation_variant_is_a_valid_rgcrl_config():

@@ -433,18 +433,14 @@ def test_run_command_logs_and_stops_after_a_failed_step(tmp_path):
 def test_tiny_real_sweep_trains_evaluates_reports_and_skips_on_rerun(tmp_path, monkeypatch):
     """One real tiny recipe run and its real evaluation, through the CLI and the commands the
     sweep builds (run in this process); the rerun runs no command at all."""
-    import importlib.util
-
     from rgcrl_trl import evaluate
+    from test_recipes import load_module
 
     def run_in_process(cmd, log, after=0):
         if "rgcrl_trl.evaluate" in cmd:
             evaluate.main(cmd[3:])
         else:
-            spec = importlib.util.spec_from_file_location("recipe", cmd[1])
-            recipe = importlib.util.module_from_spec(spec)
-            spec.loader.exec_module(recipe)
-            recipe.main(cmd[2:])
+            load_module(cmd[1]).main(cmd[2:])
         return 0
 
     monkeypatch.setattr(execute, "run_command", run_in_process)

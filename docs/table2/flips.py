@@ -40,9 +40,10 @@ def main(argv=None) -> None:
     for path in files:
         result = json.loads(path.read_text())
         clean = result["clean"]["successes"]
-        attacked = (attacked_at(result, 1.0) or {}).get("successes")
-        if attacked is None:
+        row = attacked_at(result, 1.0)
+        if row is None:
             raise SystemExit(f"{path}: no attacked test at the budget (scale 1)")
+        attacked = row["successes"]
         if len(clean) != len(attacked):
             raise SystemExit(f"{path}: {len(clean)} clean episodes, {len(attacked)} attacked")
         lost = sum(1 for c, a in zip(clean, attacked) if c and not a)
