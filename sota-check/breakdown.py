@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -30,6 +29,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "sota-check"))
 from audit import select  # noqa: E402  (the released policies of a task)
+
+from rgcrl_trl.sweep.pool import add_budget, budget_rows, write_csv  # noqa: E402
 
 
 def command(path: Path, seed: int, attack: str, scales: list[float], episodes: int,
@@ -42,20 +43,13 @@ def command(path: Path, seed: int, attack: str, scales: list[float], episodes: i
 
 def pool(results: dict, task: str) -> list[dict]:
     """``results[method] = [eval JSON, ...]`` -> one row per (method, multiple), pooled over
-    seeds x episodes (the rows of :func:`rgcrl_trl.sweep.figures.plot_budget`)."""
-    rows = []
-    for method, runs in sorted(results.items()):
-        scales = sorted({b["scale"] for r in runs for b in r["attacked"]})
-        for scale in scales:
-            parts = [b for r in runs for b in r["attacked"] if b["scale"] == scale]
-            succ = [s for b in parts for s in b["successes"]]
-            rob = [x for b in parts for x in b["robustness_per_episode"]]
-            rows.append({"task": task, "method": method, "scale": scale, "seeds": len(parts),
-                         "episodes": len(succ), "success": statistics.fmean(succ),
-                         "success_std": statistics.pstdev(succ),
-                         "robustness": statistics.fmean(rob),
-                         "robustness_std": statistics.pstdev(rob)})
-    return rows
+    seeds x episodes, as the sweep pools its budget curve (the rows of
+    :func:`rgcrl_trl.sweep.figures.plot_budget`)."""
+    groups = {(task, method): {"budget": {}} for method in sorted(results)}
+    for (_, method), g in groups.items():
+        for result in results[method]:
+            add_budget(g["budget"], result)
+    return budget_rows(groups)
 
 
 def table(rows: list[dict]) -> str:
@@ -110,7 +104,6 @@ def main(argv=None) -> int:
     rows = pool(results, args.task)
     (out / "breakdown.md").write_text(table(rows))
     from rgcrl_trl.sweep.figures import plot_budget
-    from rgcrl_trl.sweep.pool import write_csv
     write_csv(rows, out / "breakdown.csv")
     plot_budget(rows, out.parent.parent / f"{args.task}_{args.attack}.png", attack=args.attack,
                 log_x=True)

@@ -66,8 +66,8 @@ def test_breakdown_pools_each_multiple_over_seeds_and_draws_the_figure(tmp_path)
     breakdown = script("breakdown")
 
     def ev(per_scale):
-        return {"attacked": [{"scale": s, "successes": succ, "robustness_per_episode": f}
-                             for s, succ, f in per_scale]}
+        return {"attacked": [{"scale": s, "successes": succ, "robustness_per_episode": f,
+                              "delta_m": 0.0015 * s} for s, succ, f in per_scale]}
     results = {"td3_her": [ev([(1.0, [1.0, 1.0], [0.1, 0.1]), (4.0, [0.0, 1.0], [0.4, 0.6])]),
                            ev([(1.0, [1.0, 0.0], [0.1, 0.3]), (4.0, [0.0, 0.0], [0.5, 0.5])])],
                "rgcrl": [ev([(1.0, [1.0, 1.0], [0.01, 0.01])])]}
@@ -77,6 +77,7 @@ def test_breakdown_pools_each_multiple_over_seeds_and_draws_the_figure(tmp_path)
     assert by["td3_her", 4.0]["episodes"] == 4 and by["td3_her", 4.0]["seeds"] == 2
     assert abs(by["td3_her", 4.0]["success"] - 0.25) < 1e-12
     assert abs(by["td3_her", 1.0]["robustness"] - 0.15) < 1e-12
+    assert by["td3_her", 4.0]["delta_m"] == 0.006  # the budget at that multiple is kept
     assert "| td3_her | 4 | 2 | 4 | 0.250 ± 0.433 | 0.5000 ± 0.0707 |" in breakdown.table(rows)
     from rgcrl_trl.sweep.figures import plot_budget
     plot_budget(rows, tmp_path / "b.png", attack="strongest", log_x=True)

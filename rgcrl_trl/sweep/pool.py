@@ -77,14 +77,20 @@ def collect(runs: Iterable[Run], attack: str = "mixed") -> dict:
                 "clean_success": pooled(result["clean"]["successes"])[0],
                 "success": pooled(nominal["successes"])[0],
                 "robustness": pooled(nominal["robustness_per_episode"])[0]}
-        for row in result.get("attacked", []):
-            b = g["budget"].setdefault(row["scale"], {"success": [], "robustness": [],
-                                                      "seeds": 0})
-            b["success"] += row["successes"]
-            b["robustness"] += row["robustness_per_episode"]
-            b["seeds"] += 1
-            b.update({k: row[k] for k in ("delta_m", "delta_a", "eps") if k in row})
+        add_budget(g["budget"], result)
     return groups
+
+
+def add_budget(budget: dict, result: dict) -> dict:
+    """Add one eval JSON's attacked rows to ``budget[scale]`` (episodes pooled, seeds counted):
+    the input of :func:`budget_rows`, for the sweep and for ``sota-check/breakdown.py``."""
+    for row in result.get("attacked", []):
+        b = budget.setdefault(row["scale"], {"success": [], "robustness": [], "seeds": 0})
+        b["success"] += row["successes"]
+        b["robustness"] += row["robustness_per_episode"]
+        b["seeds"] += 1
+        b.update({k: row[k] for k in ("delta_m", "delta_a", "eps") if k in row})
+    return budget
 
 
 def table2_rows(groups: dict) -> list[dict]:
