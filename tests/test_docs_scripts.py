@@ -51,3 +51,37 @@ def test_flips_rejects_a_record_without_the_budget_row(tmp_path):
         flips.main(["--records", str(tmp_path)])
     with pytest.raises(SystemExit, match="no .*_Reach_s"):
         flips.main(["--records", str(tmp_path), "--task", "Reach"])
+
+
+def _eval_json(clean, attacked, f):
+    rate = lambda xs: sum(xs) / len(xs)  # noqa: E731
+    return {"episodes": len(clean), "seed": 123456, "attack": "mixed",
+            "clean": {"successes": clean, "success_rate": rate(clean)},
+            "attacked": [{"scale": 1.0, "successes": attacked, "success_rate": rate(attacked),
+                          "robustness_per_episode": f, "robustness": rate(f)}]}
+
+
+def test_released_compare_reports_figures_and_changed_episodes(tmp_path, capsys):
+    """docs/table2/released/compare.py: released figures (the file's metadata) against the
+    re-evaluation, and the episodes that changed against the run's record."""
+    import torch
+
+    compare = script("docs/table2/released/compare.py")
+    runs, models, records = tmp_path / "runs", tmp_path / "models", tmp_path / "records"
+    record = _eval_json([1, 1, 0, 1], [1, 0, 0, 1], [0.1, 0.2, 0.3, 0.4])
+    now = _eval_json([1, 1, 1, 1], [1, 0, 0, 0], [0.1, 0.2, 0.3, 0.5])
+    for root, result in ((runs, now), (records, record)):
+        (root / "rgcrl_Push_s0").mkdir(parents=True)
+        (root / "rgcrl_Push_s0" / "eval_mixed.json").write_text(json.dumps(result))
+    (models / "Push").mkdir(parents=True)
+    meta = {"commit": "abc1234", "evaluation": compare.policy_summary(record)}
+    torch.save(meta, models / "Push" / "rgcrl_s0.pt")
+    argv = ["--runs", str(runs), "--models", str(models), "--records", str(records)]
+    compare.main(argv)
+    row = capsys.readouterr().out.splitlines()[2]
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    assert cells == ["Push/rgcrl_s0", "`abc1234`", "0.75 / 1.00", "0.50 / 0.25",
+                     "0.2500 / 0.2750", "1, 1", "no"]
+    (models / "Push" / "rgcrl_s0.pt").unlink()
+    with pytest.raises(SystemExit, match="no released policy .*rgcrl_s0.pt"):
+        compare.main(argv)

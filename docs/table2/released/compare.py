@@ -10,6 +10,7 @@ budget, as released / re-evaluated, and how many of the test episodes changed ou
 """
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import torch
@@ -18,19 +19,22 @@ from rgcrl_trl.evaluate import attacked_at
 from rgcrl_trl.export import policy_summary
 
 
-def main() -> None:
+def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     here = Path(__file__).resolve().parent
     p.add_argument("--runs", default=str(here / "runs"))
     p.add_argument("--models", default="models")
     p.add_argument("--records", default="docs/runs")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     print("| policy | trained at | clean (released / now) | attacked | f | episodes changed "
           "(clean, attacked) | f per episode identical |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for path in sorted(Path(args.runs).glob("*/eval_mixed.json")):
         method, task, seed = path.parent.name.rsplit("_", 2)
-        meta = torch.load(Path(args.models) / task / f"{method}_{seed}.pt", weights_only=True)
+        released = Path(args.models) / task / f"{method}_{seed}.pt"
+        if not released.is_file():
+            sys.exit(f"{path}: no released policy {released} to compare it with")
+        meta = torch.load(released, weights_only=True)
         result = json.loads(path.read_text())
         # the figures a release records (export.policy_summary), of the file and of now
         old, new = meta["evaluation"], policy_summary(result)
