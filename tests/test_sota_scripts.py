@@ -1,6 +1,8 @@
 """The sota-check scripts' fast parts: the ablation variants' configs, the audit's table."""
 from pathlib import Path
 
+import pytest
+
 from rgcrl_trl.config import load_config, validate_rgcrl
 from test_recipes import load_module, load_recipe
 
@@ -102,3 +104,27 @@ def test_goal_shift_measures_f_on_the_same_states_under_three_goals():
     assert abs(float(out["HER future goal"][-1] - out["final achieved goal"][-1])) < 1e-6
     with pytest.raises(SystemExit):
         shift.main(["x.pt", "--episodes", "0"])
+
+
+@pytest.mark.slow
+def test_saturation_tells_a_collapsed_bang_bang_actor_from_a_smooth_one(tmp_path, capsys):
+    """sota-check/saturation.py on two released Push policies, one clean test episode each:
+    TD3-HER s1 (collapsed at the action bounds in training) is saturated on every component,
+    RGCRL s1 on almost none; bad arguments are refused by name."""
+    import json
+
+    sat = script("saturation")
+    out = tmp_path / "sat.json"
+    sat.main(["--task", "Push", "--methods", "td3_her,rgcrl", "--seeds", "1", "--episodes", "1",
+              "--json", str(out)])
+    rows = {Path(r["path"]).stem: r for r in json.loads(out.read_text())}
+    assert rows["td3_her_s1"]["saturated"] == 1.0 and rows["td3_her_s1"]["clean_success"] == 0.0
+    assert rows["rgcrl_s1"]["saturated"] < 0.2 and len(rows["rgcrl_s1"]["saturated_per_dim"]) == 3
+    assert rows["rgcrl_s1"]["mean_abs_action"] < rows["td3_her_s1"]["mean_abs_action"]
+    for bad, match in ((["--task", "Push", "--bound", "1"], "--bound"),
+                       (["--task", "Push", "--paths", "x.pt"], "one of the two"),
+                       (["--paths", str(tmp_path / "none.pt")], "no such file"),
+                       (["--paths", "HEAD:models/Push/none.pt"], "no such file")):
+        with pytest.raises(SystemExit):
+            sat.main(bad)
+        assert match in capsys.readouterr().err
