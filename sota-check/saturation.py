@@ -38,8 +38,7 @@ from audit import select  # noqa: E402  (the released policies of a task)
 from rgcrl_trl.envs import make_env  # noqa: E402
 from rgcrl_trl.checkpointing import load_policy_weights  # noqa: E402
 from rgcrl_trl.evaluate import load_policy  # noqa: E402
-
-TEST_SEED = 123_456  # the Table II test env of training seed s is seeded TEST_SEED + s
+from rgcrl_trl.sweep import DEFAULT_EVAL_SEED  # noqa: E402  (test env of seed s: + s)
 
 
 @torch.no_grad()
@@ -50,7 +49,7 @@ def saturation(path: Path, episodes: int = 10, bound: float = 0.99) -> dict:
     actor, _, cfg = load_policy(path)
     env_steps = load_policy_weights(path).get("env_steps")
     task, steps, seed = cfg["env"]["task"], cfg["env"]["episode_steps"], cfg["env"]["seed"]
-    env = make_env(task, seed=TEST_SEED + seed, max_episode_steps=steps)
+    env = make_env(task, seed=DEFAULT_EVAL_SEED + seed, max_episode_steps=steps)
     a_max = env.action_spec.space.high.abs()
     actions, successes = [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
