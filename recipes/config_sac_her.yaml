@@ -4,7 +4,8 @@
 # the TD3-specific ones, which SAC ignores: collector.exploration_sigma and
 # collector.random_action_prob (SAC explores by sampling its own TanhNormal policy; the
 # collector runs the ProbabilisticActor itself, no ExplorationNoise), optim.policy_noise,
-# optim.noise_clip and optim.policy_delay (actor, critics and alpha are updated every step).
+# optim.noise_clip and optim.policy_delay (actor, critics and alpha are updated every step);
+# optim.action_l2 must stay 0 (it penalises a deterministic actor's action; SAC's is sampled).
 #   python recipes/sac_her.py env.task=Push sac.lr_alpha=3e-4
 _base_: config_td3_her.yaml
 sac:

@@ -23,6 +23,9 @@ optim:
   policy_noise: 0.2        # Table I, c: target policy smoothing (Eq. 15-16)
   noise_clip: 0.5          # clip of the smoothing noise (TD3's default; paper: not given)
   policy_delay: 2          # actor (and its target) updated every 2 critic steps (TD3; paper: not given)
+  action_l2: 0.0           # weight of the original HER code's actor penalty action_l2 * mean((pi/a_max)^2) (HER code: 1;
+                           # paper, Table I: none, so 0). Keeps a deterministic actor off the tanh bounds
+                           # (rgcrl_trl/objectives/action_penalty.py); TD3-HER, RDDPG-HER, RGCRL, adversary; SAC-HER refuses != 0
   on_nonfinite: raise      # a NaN/inf loss or gradient: "raise" (error naming it and the step) | "skip" (drop that step, count it)
 eval:
   episodes: 10             # clean test episodes after every evaluated epoch

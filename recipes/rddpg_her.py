@@ -17,10 +17,10 @@ import sys
 from pathlib import Path
 
 import torch
-from torchrl.objectives import DDPGLoss
 
 from rgcrl_trl.attacks.config import attack_from_config
 from rgcrl_trl.config import ConfigError, load_config, validate
+from rgcrl_trl.objectives.action_penalty import PenalisedDDPGLoss
 from rgcrl_trl.objectives.rddpg import AdversarialObservations
 from rgcrl_trl.objectives.target_update import PolyakUpdate
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
@@ -53,8 +53,11 @@ def main(overrides=None):
     env, eval_env = make_envs(cfg)
     actor, critic, normalizer, behaviour = make_agent(cfg, env)
 
-    # 3. loss: DDPG with target actor and critic (soft-updated, tau = optim.tau)
-    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True, loss_function="l2")
+    # 3. loss: DDPG with target actor and critic (soft-updated, tau = optim.tau); TorchRL's
+    #    DDPGLoss, plus the optional action penalty (optim.action_l2, 0 by default)
+    loss = PenalisedDDPGLoss(actor, critic, delay_actor=True, delay_value=True,
+                             loss_function="l2", action_l2=cfg.optim.action_l2,
+                             max_action=env.full_action_spec["action"].space.high)
     loss.make_value_estimator(gamma=cfg.optim.gamma)
     target_update = PolyakUpdate(loss, tau=cfg.optim.tau)   # SoftUpdate, less Python per step
 

@@ -42,6 +42,9 @@ def validate_sac(cfg):
     if s.target_entropy != "auto" and not isinstance(s.target_entropy, (int, float)):
         raise ConfigError(f"sac.target_entropy={s.target_entropy!r} is invalid: "
                           f"'auto' or a number")
+    if cfg.optim.action_l2 != 0:
+        raise ConfigError(f"optim.action_l2={cfg.optim.action_l2!r} is invalid for SAC-HER: must "
+                          f"be 0 (the penalty is for deterministic actors: TD3-HER, RDDPG-HER, RGCRL)")
     if not s.scale_lb > 0:
         raise ConfigError(f"sac.scale_lb={s.scale_lb!r} is invalid: must be > 0")
     return cfg

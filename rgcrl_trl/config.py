@@ -107,6 +107,8 @@ def validate(cfg: DictConfig) -> DictConfig:
     for field in ("optim.lr_actor", "optim.lr_critic"):
         v = OmegaConf.select(cfg, field)
         _check(v > 0, field, v, "must be > 0")
+    _check(cfg.optim.action_l2 >= 0, "optim.action_l2", cfg.optim.action_l2,
+           "must be >= 0 (0: no action penalty, the paper's loss)")
     _check(cfg.logger.backend in ("wandb", "csv", "none"), "logger.backend", cfg.logger.backend,
            "must be one of ['wandb', 'csv', 'none']")
     _check(cfg.logger.mode in ("offline", "online"), "logger.mode", cfg.logger.mode,

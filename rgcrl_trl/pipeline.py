@@ -120,9 +120,11 @@ def trainable(params):
 
 
 def td3_loss_kwargs(cfg, env) -> dict:
-    """The TD3Loss arguments every TD3-based recipe shares: twin critics, target smoothing."""
+    """The TD3Loss arguments every TD3-based recipe shares: twin critics, target smoothing,
+    the optional action penalty."""
     return {"action_spec": env.full_action_spec["action"], "num_qvalue_nets": 2,
-            "policy_noise": cfg.optim.policy_noise, "noise_clip": cfg.optim.noise_clip}
+            "policy_noise": cfg.optim.policy_noise, "noise_clip": cfg.optim.noise_clip,
+            "action_l2": cfg.optim.action_l2}
 
 
 def make_td3_optimizers(cfg, loss):

@@ -70,6 +70,7 @@ class RGCACLoss(GoalConditionedTD3Loss):
     Args:
         actor_network, qvalue_network, action_spec, num_qvalue_nets, policy_noise,
             noise_clip, loss_function: as :class:`torchrl.objectives.TD3Loss`.
+        action_l2: as :class:`GoalConditionedTD3Loss` (default 0; not in the paper).
         beta: upper bound of E[f] (Eq. 12; Table I: 0.1).
         lambda_init: initial dual variable (paper: not given; 1.0 like SAC's alpha).
         lambda_min, lambda_max: clamp of lambda.
@@ -168,7 +169,8 @@ class RGCACLoss(GoalConditionedTD3Loss):
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """``-J_a`` (Eq. 25): ``-Q~(s, pi(s||g), g) + lambda * f`` reduced over the batch,
-        with ``Q~`` the mean of the twin critics (Eq. 24), detached."""
+        with ``Q~`` the mean of the twin critics (Eq. 24), detached; plus the optional
+        :meth:`action_penalty` (``action_l2``, not in the paper; 0 by default)."""
         obs, obs_perturbed, goal = self._inputs(tensordict)
         action, f = self._divergence(obs, obs_perturbed, goal)                  # Eq. 4
         q = self.q_values(obs, goal, action, detach=True)                       # [Z, B]
@@ -179,7 +181,8 @@ class RGCACLoss(GoalConditionedTD3Loss):
         else:   # the mean of f * weight over the batch is the mean of f over the mask
             weight = mask.to(f.dtype) / mask.to(f.dtype).mean().clamp_min(1.0 / f.numel())
             f_robust, f_seen = f * weight, f[mask]
-        loss_actor = self._reduce(-q_avg + self.lambda_ * f_robust, tensordict)  # -J_a, Eq. 25
+        loss_actor = self._reduce(-q_avg + self.lambda_ * f_robust               # -J_a, Eq. 25
+                                  + self.action_penalty(action), tensordict)    # (option)
         return loss_actor, {"f": f_seen.detach(), "state_action_value_actor": q.detach()}
 
     def lambda_loss_from_f(self, f: torch.Tensor) -> tuple[torch.Tensor, dict]:

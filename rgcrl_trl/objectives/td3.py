@@ -8,7 +8,9 @@ project's networks (:mod:`rgcrl_trl.models`) directly on the loss's parameter te
 * critics (Eq. 13-17): ``y = r + gamma * (1 - terminated) * min_z Q'_z(s', a', g)`` with
   ``a' = clip(pi'(s'||g) + clip(c * nu, -noise_clip, noise_clip))`` and the critic loss
   ``sum_z dist(Q_z(s, a, g), y)``, reduced over the batch (:meth:`value_loss`);
-* actor: ``-Q_1(s, pi(s||g), g)`` with the critics detached (:meth:`actor_loss`).
+* actor: ``-Q_1(s, pi(s||g), g)`` with the critics detached (:meth:`actor_loss`), plus, with
+  ``action_l2 > 0`` (off by default), the original HER code's ``action_l2 * mean((pi /
+  a_max)^2)`` (:mod:`rgcrl_trl.objectives.action_penalty`).
 
 The twin critics are one batched matrix product per layer on the loss's stacked ``[Z, out,
 in]`` weights (:func:`rgcrl_trl.models.mlp_apply`), the inputs are normalised once per
@@ -37,6 +39,8 @@ from torchrl.objectives.value import TD0Estimator
 from rgcrl_trl.models import (GoalConditionedActorNet, GoalConditionedCriticNet, actor_head,
                               critic_input, mlp_apply, mlp_weights)
 
+from .action_penalty import action_l2_penalty, check_action_l2
+
 __all__ = ["GoalConditionedTD3Loss"]
 
 
@@ -48,12 +52,15 @@ def next_key(key):
 class GoalConditionedTD3Loss(TD3Loss):
     """:class:`torchrl.objectives.TD3Loss` on stacked twin critics (module docstring).
 
-    Args: as :class:`torchrl.objectives.TD3Loss`. The actor reads ``(observation, goal)``
-    keys and the critic ``(observation, goal, action)``.
+    Args: as :class:`torchrl.objectives.TD3Loss`, plus ``action_l2`` (default 0: none), the
+    weight of the actor's action penalty (:mod:`rgcrl_trl.objectives.action_penalty`). The
+    actor reads ``(observation, goal)`` keys and the critic ``(observation, goal, action)``.
     """
 
-    def __init__(self, actor_network, qvalue_network, **td3_kwargs):
+    def __init__(self, actor_network, qvalue_network, *, action_l2: float = 0.0, **td3_kwargs):
+        action_l2 = check_action_l2(action_l2)
         super().__init__(actor_network, qvalue_network, **td3_kwargs)
+        self.action_l2 = action_l2
         self.obs_key, self.goal_key = list(actor_network.in_keys)
         self._stacked = None  # the stacked weights, read once (see stacked_networks)
 
@@ -146,6 +153,13 @@ class GoalConditionedTD3Loss(TD3Loss):
         return self._reduce_loss(per_sample, tensordict=tensordict,
                                  weights=self._maybe_get_priority_weight(tensordict))
 
+    def action_penalty(self, action: torch.Tensor) -> torch.Tensor | float:
+        """``action_l2 * mean((a / a_max)^2)`` per sample, or ``0.0`` when ``action_l2`` is 0
+        (nothing computed: the loss is exactly TD3's)."""
+        if self.action_l2 == 0:
+            return 0.0
+        return self.action_l2 * action_l2_penalty(action, self.max_action)
+
     # ------------------------------------------------------------------ losses
     def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """Eq. 14-17: the clipped double-Q critic loss (TD(0) target with policy smoothing)."""
@@ -174,10 +188,12 @@ class GoalConditionedTD3Loss(TD3Loss):
             "pred_value": current.detach(), "target_value": target}
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        """TD3's deterministic policy gradient: ``-Q_1(s, pi(s||g), g)``, critics detached.
+        """TD3's deterministic policy gradient: ``-Q_1(s, pi(s||g), g)``, critics detached,
+        plus :meth:`action_penalty`.
 
         Only the first critic is evaluated (the only one the gradient depends on; TorchRL's
         evaluates all of them), so ``state_action_value_actor`` is ``[1, B]``."""
         obs, goal = self.normalize(tensordict.get(self.obs_key), tensordict.get(self.goal_key))
-        q1 = self.q_values(obs, goal, self.policy(obs, goal), detach=True, index=0)
-        return self._reduce(-q1, tensordict), {"state_action_value_actor": q1.detach()[None]}
+        action = self.policy(obs, goal)
+        q1 = self.q_values(obs, goal, action, detach=True, index=0)
+        return self._reduce(-q1 + self.action_penalty(action), tensordict), {"state_action_value_actor": q1.detach()[None]}
