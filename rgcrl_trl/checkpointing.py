@@ -103,16 +103,16 @@ def load_checkpoint(path: str | Path, kind: str | None = "checkpoint") -> dict:
 
 
 def load_policy_weights(path: str | Path) -> dict:
-    """``{"config", "actor", "normalizer", "loss"}`` state dicts of a run's networks, from its
-    final ``checkpoint.pt``, from a released policy (no ``"loss"``) or from the ``state.pt``
-    of a run in progress or stopped (the
-    networks as they are at that point: ``trainer.loss_module`` holds the actor's weights
+    """``{"config", "actor", "normalizer", "loss", "env_steps"}``: the state dicts of a run's
+    networks and the env steps it was trained for, from its final ``checkpoint.pt``, from a
+    released policy (no ``"loss"``) or from the ``state.pt`` of a run in progress or stopped
+    (the networks as they are at that point: ``trainer.loss_module`` holds the actor's weights
     under ``actor_network_params.``). Read with ``weights_only=True``."""
     ckpt = load_checkpoint(path, kind=None)
     if ckpt.get("kind") == "policy":   # a released policy: actor and normaliser only
         return ckpt
-    if ckpt.get("kind") != "state":
-        return ckpt
+    if ckpt.get("kind") != "state":    # a final checkpoint.pt: its counters hold the steps
+        return {**ckpt, "env_steps": ckpt.get("counters", {}).get("collected_frames")}
     trainer = ckpt["trainer"]
     loss = trainer["loss_module"]
     prefix = "actor_network_params."

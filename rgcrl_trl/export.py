@@ -79,9 +79,8 @@ def export_policy(src: str | Path, dst: str | Path, *, commit: str | None = None
     commit = commit or weights.get("commit")
     if not commit:
         raise ValueError(f"{str(src)!r} records no commit; pass commit= (the run's code)")
-    env_steps = weights.get("env_steps", weights.get("counters", {}).get("collected_frames"))
     meta = {"task": config["env"]["task"], "method": _method(config),
-            "seed": config["env"]["seed"], "commit": commit, "env_steps": env_steps}
+            "seed": config["env"]["seed"], "commit": commit, "env_steps": weights.get("env_steps")}
     if evaluation is not None:
         meta["evaluation"] = policy_summary(evaluation)
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
