@@ -103,7 +103,10 @@ networks of a run that had not finished (its `state.pt`; the env steps say how f
 Table II policy. `adversaries/<task>/x<budget scale>_<reward>[_<map>]/<victim>.pt` are learned
 adversaries (`recipes/adversary.py`, method `adversary`, trained by
 `sota-check/adversaries.py` against `models/<task>/<victim>.pt`); test a victim under one
-with `--attack learned:<file>` at the budget scale it was trained at. Table II from these files
+with `--attack learned:<file>` at the budget scale it was trained at.
+`ablations/<name>/<task>/<method>_s<seed>.pt` are runs outside the Table II protocol (the
+setting `<name>` changed; docs/RESULTS.md has each one's command): not Table II policies, and
+`--policies models` does not read them. Table II from these files
 with your checkout's code, without training: `python -m rgcrl_trl.sweep --policies models
 --tasks Reach,Push --seeds 0,1,2,3,4 --out runs/released --episodes 100` (docs/evaluation.md).
 
