@@ -42,10 +42,11 @@ def models(task: str, root: Path = ROOT / "models") -> list[tuple[str, int, Path
     return out
 
 
-def select(task: str, methods: str | None, seeds: str | None) -> list[tuple[str, int, Path]]:
-    """:func:`models` of ``task`` restricted to comma-separated ``methods`` and ``seeds``
-    (``None``: all)."""
-    found = models(task)
+def select(task: str, methods: str | None, seeds: str | None,
+           root: Path = ROOT / "models") -> list[tuple[str, int, Path]]:
+    """:func:`models` of ``task`` under ``root`` restricted to comma-separated ``methods`` and
+    ``seeds`` (``None``: all)."""
+    found = models(task, Path(root))
     if methods:
         keep = set(methods.split(","))
         found = [m for m in found if m[0] in keep]

@@ -4,8 +4,9 @@ released policy of a task against the budget multiple, under one attack.
     python sota-check/breakdown.py --task Reach --attack strongest --scales 1,2,4,8,16,32 --dry-run
     python sota-check/breakdown.py --task Push --attack mixed --scales 1,4,16,32,64 \
         [--methods td3_her,rgcrl] [--seeds 0] [--episodes 20] [--out docs/table2/breakdown]
+        [--models models/ablations/action_l2]
 
-For each ``models/<task>/<method>_s<seed>.pt`` it runs the Table II protocol at every multiple
+For each ``<models>/<task>/<method>_s<seed>.pt`` (``--models``, default ``models``) it runs the Table II protocol at every multiple
 in one evaluation (``python -m rgcrl_trl.evaluate MODEL --attack A --budget-scales S
 --budget-episodes N --seed 123456+seed --attack-config recipes/config_rgcrl.yaml --json``;
 the budget of the recipes' ``attack`` section times each multiple), into
@@ -71,6 +72,8 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", default=None, help="comma-separated (default: every released one)")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--out", default="docs/table2/breakdown")
+    p.add_argument("--models", default=str(ROOT / "models"),
+                   help="the folder of released policies, DIR/<task>/<method>_s<seed>.pt")
     p.add_argument("--dry-run", action="store_true")
     args = p.parse_args(argv)
     if args.attack.startswith("learned:"):
@@ -81,9 +84,11 @@ def main(argv=None) -> int:
         p.error(f"--scales must be comma-separated numbers, got {args.scales!r}")
     if not scales or any(not (s > 0) for s in scales):
         p.error(f"--scales must be numbers > 0, got {args.scales!r}")
-    found = select(args.task, args.methods, args.seeds)
+    if not Path(args.models).is_dir():
+        p.error(f"--models {args.models!r} is not a folder")
+    found = select(args.task, args.methods, args.seeds, Path(args.models).resolve())
     if not found:
-        p.error(f"no released policy under models/{args.task}/ matches")
+        p.error(f"no released policy under {args.models}/{args.task}/ matches")
     out = Path(args.out).resolve() / args.task / args.attack
     results: dict = {}
     for method, seed, path in found:

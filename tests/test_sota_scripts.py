@@ -89,6 +89,25 @@ def test_breakdown_pools_each_multiple_over_seeds_and_draws_the_figure(tmp_path)
             breakdown.main(["--scales", bad, "--dry-run"])
 
 
+def test_breakdown_reads_another_policy_folder_and_refuses_a_missing_one(tmp_path, capsys):
+    """--models DIR: the policies of DIR/<task>/ (an ablation's, say) are the ones evaluated,
+    not models/'s; a folder that is not there is refused by name before any work."""
+    import shutil
+
+    breakdown, audit = script("breakdown"), script("audit")
+    (tmp_path / "Reach").mkdir()
+    shutil.copy(ROOT / "models" / "Reach" / "td3_her_s0.pt", tmp_path / "Reach" / "td3_her_s4.pt")
+    assert [(m, s) for m, s, _ in audit.select("Reach", None, None, tmp_path)] == [("td3_her", 4)]
+    assert breakdown.main(["--task", "Reach", "--models", str(tmp_path), "--dry-run",
+                           "--out", str(tmp_path / "out")]) == 0
+    cmds = capsys.readouterr().out.strip().splitlines()
+    assert len(cmds) == 1 and str(tmp_path / "Reach" / "td3_her_s4.pt") in cmds[0]
+    assert "--seed 123460" in cmds[0]
+    with pytest.raises(SystemExit):
+        breakdown.main(["--task", "Reach", "--models", str(tmp_path / "nope"), "--dry-run"])
+    assert "nope" in capsys.readouterr().err
+
+
 def test_goal_shift_measures_f_on_the_same_states_under_three_goals():
     """sota-check/goal_shift.py: one episode of a released policy, f on its 50 states with
     the desired, a future-achieved and the final achieved goal; the last two coincide at the
