@@ -6,10 +6,12 @@ released policy of a task against the budget multiple, under one attack.
         [--methods td3_her,rgcrl] [--seeds 0] [--episodes 20] [--out docs/table2/breakdown]
         [--models models/ablations/action_l2]
 
-For each ``<models>/<task>/<method>_s<seed>.pt`` (``--models``, default ``models``) it runs the Table II protocol at every multiple
-in one evaluation (``python -m rgcrl_trl.evaluate MODEL --attack A --budget-scales S
---budget-episodes N --seed 123456+seed --attack-config recipes/config_rgcrl.yaml --json``;
-the budget of the recipes' ``attack`` section times each multiple), into
+For each ``<models>/<task>/<method>_s<seed>.pt`` (``--models``, default ``models``; an
+ablation's folder such as ``models/ablations/action_l2`` works too) it runs the Table II
+protocol at every multiple in one evaluation (``python -m rgcrl_trl.evaluate MODEL --attack A
+--budget-scales S --budget-episodes N --seed 123456+seed --attack-config
+recipes/config_rgcrl.yaml --json``; the budget of the recipes' ``attack`` section times each
+multiple), into
 ``<out>/<task>/<attack>/<method>_s<seed>.json`` (skipped when it exists: a curve is extended
 by rerunning with more multiples only if its JSON is removed). It then pools each method over
 seeds x episodes into ``<out>/<task>/<attack>/breakdown.csv`` and ``breakdown.md``, and draws
