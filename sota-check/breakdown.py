@@ -86,9 +86,10 @@ def main(argv=None) -> int:
         p.error(f"--scales must be comma-separated numbers, got {args.scales!r}")
     if not scales or any(not (s > 0) for s in scales):
         p.error(f"--scales must be numbers > 0, got {args.scales!r}")
-    if not Path(args.models).is_dir():
+    models_dir = Path(args.models).resolve()
+    if not models_dir.is_dir():
         p.error(f"--models {args.models!r} is not a folder")
-    found = select(args.task, args.methods, args.seeds, Path(args.models).resolve())
+    found = select(args.task, args.methods, args.seeds, models_dir)
     if not found:
         p.error(f"no released policy under {args.models}/{args.task}/ matches")
     out = Path(args.out).resolve() / args.task / args.attack
