@@ -15,6 +15,9 @@ replay:
   batch_size: 256          # Table I
   her_strategy: future     # "future" | "final" | "episode"
   relabel_ratio: 0.8       # share of relabelled goals (k = 4)
+  refill_transitions: 25000  # after a resume from a portable state (replay buffer dropped): env steps collected
+                           # with the restored policy before learning goes on (0: learn from the first episode on,
+                           # which made a late run forget, docs/RESULTS.md); no effect on a run that kept its buffer
 optim:
   lr_actor: 1.0e-3         # Table I, l_a
   lr_critic: 1.0e-3        # Table I, l_c

@@ -46,7 +46,7 @@ REPLAY_DROPPED = "replay_dropped"
 #: restored on another machine under another path, resumes from where it is now)
 RESUMABLE_OVERRIDES = ("resume", "threads", "logger.progress_bar", "logger.out_dir",
                        "collector.epochs", "eval.final_episodes", "checkpoint.every_epochs",
-                       "checkpoint.keep_state")
+                       "checkpoint.keep_state", "replay.refill_transitions")
 
 
 @contextlib.contextmanager

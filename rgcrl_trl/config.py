@@ -94,6 +94,9 @@ def validate(cfg: DictConfig) -> DictConfig:
         _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, field, v, pos_int)
     L = cfg.collector.learning_steps
     _check(isinstance(L, int) and L >= 0, "collector.learning_steps", L, "must be an int >= 0")
+    v = cfg.replay.refill_transitions
+    _check(isinstance(v, int) and not isinstance(v, bool) and v >= 0, "replay.refill_transitions",
+           v, "must be an int >= 0 (more than the buffer holds: refilled to full)")
     _check(0 <= cfg.replay.relabel_ratio <= 1, "replay.relabel_ratio", cfg.replay.relabel_ratio,
            "must be in [0, 1]")
     _check(cfg.replay.her_strategy in STRATEGIES, "replay.her_strategy", cfg.replay.her_strategy,

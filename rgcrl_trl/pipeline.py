@@ -21,7 +21,7 @@ from rgcrl_trl.rollouts import evaluate_policy, evaluate_under_attack
 from rgcrl_trl.her import make_her_replay_buffer
 from rgcrl_trl.logger import cfg_to_dict, make_logger
 from rgcrl_trl.training import (EpisodeReplay, EpochEvaluation, FinalArtifacts, NormalizerHook,
-                                TrainLog)
+                                ReplayRefill, TrainLog)
 from rgcrl_trl.safety import NonFiniteGuard, find_optimizers
 from rgcrl_trl.trainer_access import (optim_count, registered_modules, run_shutdown_hooks,
                                       stop_requested)
@@ -187,6 +187,8 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
                          envs={"train": trainer.collector.env, "eval": eval_env},
                          generators=generators, logger=logger)
     run_state.register(trainer)  # after the evaluation: a saved epoch includes its evaluation
+    ReplayRefill(buffer, cfg.replay.refill_transitions, learning_steps=cfg.collector.learning_steps,
+                 episode_steps=T, drops=lambda: run_state.replay_dropped).register(trainer)
 
     def final_eval():
         eval_env.set_seed(eval_seed(cfg))

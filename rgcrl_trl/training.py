@@ -11,6 +11,8 @@ hook                       trainer stage           what it does
 :class:`NormalizerHook`    ``batch_process``       folds the new episode into the input stats
 :class:`EpisodeReplay`     ``batch_process`` /     stores the episode as one buffer element;
                            ``process_optim_batch`` samples a HER-relabelled batch per step
+:class:`ReplayRefill`      ``batch_process``       after a replay drop: no learning steps until
+                                                   the buffer is refilled
 :class:`TrainLog`          ``post_optim_complete`` logs the mean losses under ``train/``
 :class:`EpochEvaluation`   ``post_steps_log``      every epoch: clean success rate (``eval/``)
 :class:`FinalArtifacts`    ``shutdown``            checkpoint (state dicts) + JSON summary
@@ -108,6 +110,64 @@ class EpisodeReplay(ReplayBufferTrainer):
         trainer.register_op("batch_process", self.extend)
         trainer.register_op("process_optim_batch", self.sample)
         trainer.register_module(name, self)
+
+
+class ReplayRefill(TrainerHookBase):
+    """After a resume from a portable state (:mod:`rgcrl_trl.checkpointing`: the replay
+    buffer was dropped), collect ``transitions`` env steps with the restored policy, its
+    exploration included, before the learning steps go on (``replay.refill_transitions``).
+
+    Without it the restored networks take their ``L`` learning steps per episode from the
+    first episode on, on a buffer of a few episodes: a late run overfits them and forgets
+    what it knew (docs/RESULTS.md, RGCRL PickAndPlace s0 resumed at 1.55 M env steps). A run
+    that never lost its buffer is not touched. The refill's env steps count towards the run's
+    total, so the run ends at the same env step with that many fewer learning steps; where the
+    refill ended is added to the drop's record (``learning_resumed_at``).
+
+    A ``batch_process`` hook after :class:`EpisodeReplay` (it sees the new episode stored): it
+    sets the Trainer's ``optim_steps_per_batch`` to 0 while the buffer holds fewer than
+    ``transitions`` transitions since the last drop, and back to ``learning_steps`` after.
+    """
+
+    def __init__(self, buffer, transitions: int, *, learning_steps: int, episode_steps: int,
+                 drops: Callable[[], list]):
+        self.buffer, self.learning_steps, self.drops = buffer, learning_steps, drops
+        self.episode_steps = episode_steps
+        # a buffer smaller than the refill is refilled when full
+        self.transitions = min(int(transitions), buffer.storage.max_size * episode_steps)
+        self.trainer: Trainer | None = None
+        self.was_refilling = False
+
+    def stored(self) -> int:
+        return len(self.buffer) * self.episode_steps
+
+    def refilling(self) -> bool:
+        """A drop is on record and the buffer holds fewer transitions than the refill (a run
+        that refilled and then trained on never has so few again, unless dropped again)."""
+        return bool(self.drops()) and self.stored() < self.transitions
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        if self.refilling():
+            if not self.was_refilling:
+                print(f"[refill] the replay buffer was dropped at env step "
+                      f"{self.drops()[-1]['env_steps']}: {self.stored()} transitions stored, "
+                      f"collecting up to {self.transitions} with the restored policy before "
+                      f"learning goes on", flush=True)
+            self.was_refilling = True
+            self.trainer.optim_steps_per_batch = 0
+            return batch
+        if self.was_refilling:
+            at = int(self.trainer.collected_frames) + batch.numel()   # after this episode
+            self.drops()[-1].update(refill_transitions=self.transitions, learning_resumed_at=at)
+            print(f"[refill] {self.stored()} transitions stored: learning resumes at env step "
+                  f"{at}", flush=True)
+            self.was_refilling = False
+        self.trainer.optim_steps_per_batch = self.learning_steps
+        return batch
+
+    def register(self, trainer: Trainer, name: str = "replay_refill"):
+        self.trainer = trainer
+        trainer.register_op("batch_process", self)
 
 
 class TrainLog(TrainerHookBase):

@@ -437,6 +437,8 @@ def test_a_portable_state_resumes_without_its_replay_buffer_and_says_so(tmp_path
     assert summary["config"]["logger"]["out_dir"] == str(old)
     assert summary["counters"]["collected_frames"] == 300
     assert summary[REPLAY_DROPPED] == [{"env_steps": 200, "transitions": 200}]
+    # the default refill (25,000 transitions) is not reached in 2 episodes: no learning step
+    assert summary["counters"]["optim_steps"] == 4 * 3
     resumed = load_checkpoint(old / name / "state.pt", kind="state")
     assert resumed["trainer"]["replay_buffer"]["len"] == 2   # only what it collected since
     assert resumed[REPLAY_DROPPED] == portable[REPLAY_DROPPED]
@@ -444,3 +446,36 @@ def test_a_portable_state_resumes_without_its_replay_buffer_and_says_so(tmp_path
     assert twice == [{"env_steps": 200, "transitions": 200}, {"env_steps": 300, "transitions": 100}]
     with pytest.raises(ValueError, match="needs a state.pt dict.*'checkpoint'"):
         without_replay(load_checkpoint(old / name / "checkpoint.pt"))
+
+
+@pytest.mark.slow
+def test_a_run_resumed_without_its_buffer_refills_it_before_learning_again(tmp_path, capsys):
+    """replay.refill_transitions: after a resume from a portable state the restored policy
+    collects that many transitions before the learning steps go on; where learning resumed is
+    recorded with the drop; a run that kept its buffer learns after every episode."""
+    from rgcrl_trl.checkpointing import REPLAY_DROPPED, save_portable_state
+
+    recipe = load_recipe("td3_her")
+    run = tmp_path / "run"
+    base = [*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}", "logger.exp_name=run",
+            "checkpoint.keep_state=true"]
+    recipe.main(base)   # 4 episodes of 50 steps, 3 learning steps after each
+    save_portable_state(run / "state.pt", run / "state.pt")
+    (run / "checkpoint.pt").unlink()
+    capsys.readouterr()
+    done = recipe.main([*base, "resume=true", "collector.epochs=4", "replay.refill_transitions=100"])
+    out = capsys.readouterr().out
+    assert done.final_artifacts.completed
+    assert "[refill] the replay buffer was dropped at env step 200: 50 transitions stored" in out
+    assert "learning resumes at env step 300" in out
+    summary = json.loads((run / "summary.json").read_text())
+    # episode 5 refills (50 < 100 stored), episodes 6-8 learn
+    assert summary["counters"]["optim_steps"] == 4 * 3 + 3 * 3
+    assert summary[REPLAY_DROPPED] == [{"env_steps": 200, "transitions": 200,
+                                        "refill_transitions": 100, "learning_resumed_at": 300}]
+    # an exact resume of a run that kept its buffer never refills, whatever the setting
+    done = recipe.main([*base, "resume=true", "collector.epochs=5", "replay.refill_transitions=100"])
+    assert "[refill]" not in capsys.readouterr().out
+    assert json.loads((run / "summary.json").read_text())["counters"]["optim_steps"] == 21 + 2 * 3
+    with pytest.raises(ConfigError, match=r"replay.refill_transitions=-1 is invalid"):
+        recipe.main([*base, "logger.exp_name=bad", "replay.refill_transitions=-1"])

@@ -147,3 +147,25 @@ def test_saturation_tells_a_collapsed_bang_bang_actor_from_a_smooth_one(tmp_path
         with pytest.raises(SystemExit):
             sat.main(bad)
         assert match in capsys.readouterr().err
+
+
+def test_grasp_splits_success_by_goal_height_and_refuses_a_task_without_lifting(capsys):
+    """sota-check/grasp.py: a pushing policy (table goals solved, air goals not, the object
+    never lifted) is told apart by the per-height split; a Reach policy is refused by name."""
+    grasp = script("grasp")
+    heights = [0.0, 0.0, 0.002, 0.03, 0.04, 0.08, 0.15, 0.19]
+    lifts = [0.0, 0.001, 0.0, 0.0, 0.02, 0.0, 0.12, 0.0]
+    successes = [1, 1, 0, 1, 0, 0, 1, 0]
+    out = grasp.split(heights, lifts, successes)
+    assert out["episodes"] == 8 and out["success"] == pytest.approx(4 / 8)
+    assert out["bins"]["table"] == {"episodes": 3, "success": pytest.approx(2 / 3)}
+    assert out["bins"]["low air"] == {"episodes": 2, "success": pytest.approx(0.5)}
+    assert out["bins"]["high air"] == {"episodes": 3, "success": pytest.approx(1 / 3)}
+    assert out["lifted_share"] == pytest.approx(2 / 8)
+    assert out["mean_max_lift"] == pytest.approx(sum(lifts) / 8)
+    assert grasp.split([0.1], [0.0], [0])["bins"]["table"] == {"episodes": 0, "success": None}
+    with pytest.raises(ValueError, match="equal non-empty"):
+        grasp.split([0.0, 0.1], [0.0], [1])
+    with pytest.raises(SystemExit):
+        grasp.main(["--task", "Reach", "--seeds", "0", "--episodes", "1"])
+    assert "'Reach'" in capsys.readouterr().err
