@@ -12,9 +12,11 @@
 * a *portable state* (:func:`without_replay`, :func:`save_portable_state`) — a ``state.pt``
   less its replay buffer, a few MB instead of ~230 bytes per stored env step, small enough to
   carry off a machine that may not come back (e.g. committed). A run resumed from it goes on
-  with the same weights, optimisers, counters and RNGs, but refills its buffer from empty: it
-  is not the uninterrupted run, so the drop is recorded (``"replay_dropped"``), announced on
-  resume, carried into later ``state.pt`` s and written into ``summary.json``.
+  with the same weights, optimisers, counters and RNGs, but refills its buffer from empty
+  (``replay.refill_transitions`` env steps without learning first,
+  :class:`rgcrl_trl.training.ReplayRefill`): it is not the uninterrupted run, so the drop is
+  recorded (``"replay_dropped"``), announced on resume, carried into later ``state.pt`` s and
+  written into ``summary.json``.
 
 Every file is written to ``<name>.tmp``, fsynced, then renamed over the old one, so a kill
 during a write leaves the previous file intact; every file is read with

@@ -7,8 +7,9 @@ machine does not come back. ``--save-portable DIR`` writes ``DIR/<method>_<task>
 for every run of the grid that has a ``state.pt`` and has not finished: the state less its
 replay buffer (:func:`rgcrl_trl.checkpointing.without_replay`), a few MB, small enough to
 commit. On a new machine ``--restore-portable DIR`` puts each one back as its run's
-``state.pt``, and the usual sweep command resumes it, from an empty buffer (the drop is
-recorded in the run's ``summary.json``). A run that has a ``state.pt`` of its own (the exact
+``state.pt``, and the usual sweep command resumes it, from an empty buffer that it refills
+before it learns again (``replay.refill_transitions``; the drop is recorded in the run's
+``summary.json``). A run that has a ``state.pt`` of its own (the exact
 one) or has finished is never overwritten.
 """
 from __future__ import annotations
