@@ -21,9 +21,7 @@ What it does not do: it does not attack, and it is not part of Table II.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-import tempfile
 from pathlib import Path
 
 import torch
@@ -31,8 +29,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "sota-check"))
-from audit import select  # noqa: E402  (the released policies of a task)
-from saturation import label, resolve  # noqa: E402  (REV:PATH and the committed label)
+from saturation import add_policy_arguments, policy_rows  # noqa: E402  (which policies; --json)
 
 from rgcrl_trl.envs import make_env  # noqa: E402
 from rgcrl_trl.checkpointing import load_policy_weights  # noqa: E402
@@ -105,38 +102,12 @@ def table(rows: list[dict]) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--task", default=None, help="every released policy of models/<task>/")
-    p.add_argument("--methods", default=None, help="comma-separated (with --task)")
-    p.add_argument("--seeds", default=None, help="comma-separated (with --task)")
-    p.add_argument("--paths", default=None, help="comma-separated checkpoint / state / policy files")
+    add_policy_arguments(p)
     p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--json", default=None, help="also write the rows to this file")
     args = p.parse_args(argv)
     if args.episodes <= 0:
         p.error(f"--episodes must be > 0, got {args.episodes}")
-    if (args.task is None) == (args.paths is None):
-        p.error("give --task (released policies) or --paths, one of the two")
-    if args.task is not None:
-        paths = [path for _, _, path in select(args.task, args.methods, args.seeds)]
-        if not paths:
-            p.error(f"no released policy under models/{args.task}/ matches")
-    else:
-        paths = [x.strip() for x in args.paths.split(",") if x.strip()]
-    with tempfile.TemporaryDirectory() as tmp:
-        files = {spec: resolve(spec, Path(tmp)) for spec in paths}
-        missing = [str(spec) for spec, path in files.items() if path is None]
-        if missing:
-            p.error(f"no such file, nor a committed REV:PATH: {', '.join(missing)}")
-        rows = []
-        for spec, path in files.items():
-            try:
-                rows.append({**grasp(path, args.episodes), "path": label(spec)})
-            except ValueError as err:
-                p.error(str(err))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
-    print(table(rows), end="")
+    print(table(policy_rows(p, args, lambda path: grasp(path, args.episodes))), end="")
     return 0
 
 

@@ -102,21 +102,19 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def add_policy_arguments(p: argparse.ArgumentParser) -> None:
+    """``--task`` / ``--methods`` / ``--seeds`` (released policies) or ``--paths``; ``--json``."""
     p.add_argument("--task", default=None, help="every released policy of models/<task>/")
     p.add_argument("--methods", default=None, help="comma-separated (with --task)")
     p.add_argument("--seeds", default=None, help="comma-separated (with --task)")
     p.add_argument("--paths", default=None, help="comma-separated checkpoint / state / policy files")
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--bound", type=float, default=0.99,
-                   help="|a| / a_max above this counts as saturated (0 < bound < 1)")
     p.add_argument("--json", default=None, help="also write the rows to this file")
-    args = p.parse_args(argv)
-    if args.episodes <= 0:
-        p.error(f"--episodes must be > 0, got {args.episodes}")
-    if not 0.0 < args.bound < 1.0:
-        p.error(f"--bound must be in (0, 1), got {args.bound}")
+
+
+def policy_rows(p: argparse.ArgumentParser, args, measure) -> list[dict]:
+    """``measure(path)`` of every policy the arguments of :func:`add_policy_arguments` name,
+    each row with its ``path`` label, written to ``--json`` if given; a bad choice of
+    policies, or a ``ValueError`` of ``measure``, ends with ``p.error``."""
     if (args.task is None) == (args.paths is None):
         p.error("give --task (released policies) or --paths, one of the two")
     if args.task is not None:
@@ -130,11 +128,30 @@ def main(argv=None) -> int:
         missing = [str(spec) for spec, path in files.items() if path is None]
         if missing:
             p.error(f"no such file, nor a committed REV:PATH: {', '.join(missing)}")
-        rows = [{**saturation(path, args.episodes, args.bound), "path": label(spec)}
-                for spec, path in files.items()]
+        rows = []
+        for spec, path in files.items():
+            try:
+                rows.append({**measure(path), "path": label(spec)})
+            except ValueError as err:
+                p.error(str(err))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    add_policy_arguments(p)
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--bound", type=float, default=0.99,
+                   help="|a| / a_max above this counts as saturated (0 < bound < 1)")
+    args = p.parse_args(argv)
+    if args.episodes <= 0:
+        p.error(f"--episodes must be > 0, got {args.episodes}")
+    if not 0.0 < args.bound < 1.0:
+        p.error(f"--bound must be in (0, 1), got {args.bound}")
+    rows = policy_rows(p, args, lambda path: saturation(path, args.episodes, args.bound))
     print(table(rows), end="")
     return 0
 
