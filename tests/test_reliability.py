@@ -475,7 +475,9 @@ def test_a_run_resumed_without_its_buffer_refills_it_before_learning_again(tmp_p
                                         "refill_transitions": 100, "learning_resumed_at": 300}]
     # an exact resume of a run that kept its buffer never refills, whatever the setting
     done = recipe.main([*base, "resume=true", "collector.epochs=5", "replay.refill_transitions=100"])
-    assert "[refill]" not in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "[refill]" not in out and "from an empty buffer" not in out
+    assert "dropped at env step 200 (on record) and refilled since" in out
     assert json.loads((run / "summary.json").read_text())["counters"]["optim_steps"] == 21 + 2 * 3
     with pytest.raises(ConfigError, match=r"replay.refill_transitions=-1 is invalid"):
         recipe.main([*base, "logger.exp_name=bad", "replay.refill_transitions=-1"])
