@@ -364,16 +364,16 @@ class RunState(TrainerHookBase):
         # rgcrl_trl.pipeline.train then only writes the final artifacts)
         self.episodes = int(state["episodes"])
         self.replay_dropped = list(state.get(REPLAY_DROPPED, []))
-        replay = state["trainer"].get("replay_buffer")
-        for drop in self.replay_dropped[-1:]:
+        if self.replay_dropped:
+            drop, replay = self.replay_dropped[-1], state["trainer"].get("replay_buffer")
             if isinstance(replay, dict) and replay.get("len"):   # refilled since the drop
                 print(f"[resume] {str(self.path)!r}: its replay buffer was dropped at env step "
                       f"{drop['env_steps']} (on record) and refilled since; it resumes with "
                       f"that buffer", flush=True)
-                continue
-            print(f"[resume] {str(self.path)!r} is a portable state: its replay buffer "
-                  f"({drop['transitions']} transitions) was dropped at env step "
-                  f"{drop['env_steps']}; training goes on from an empty buffer", flush=True)
+            else:
+                print(f"[resume] {str(self.path)!r} is a portable state: its replay buffer "
+                      f"({drop['transitions']} transitions) was dropped at env step "
+                      f"{drop['env_steps']}; training goes on from an empty buffer", flush=True)
         torch.set_rng_state(state["torch_rng"])
         for name, g in self.generators.items():
             saved = state["generators"]

@@ -187,8 +187,8 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
                          envs={"train": trainer.collector.env, "eval": eval_env},
                          generators=generators, logger=logger)
     run_state.register(trainer)  # after the evaluation: a saved epoch includes its evaluation
-    ReplayRefill(buffer, cfg.replay.refill_transitions, learning_steps=cfg.collector.learning_steps,
-                 episode_steps=T, drops=lambda: run_state.replay_dropped).register(trainer)
+    ReplayRefill(buffer, cfg.replay.refill_transitions, episode_steps=T,
+                 drops=lambda: run_state.replay_dropped).register(trainer)
 
     def final_eval():
         eval_env.set_seed(eval_seed(cfg))

@@ -126,16 +126,15 @@ class ReplayRefill(TrainerHookBase):
 
     A ``batch_process`` hook after :class:`EpisodeReplay` (it sees the new episode stored): it
     sets the Trainer's ``optim_steps_per_batch`` to 0 while the buffer holds fewer than
-    ``transitions`` transitions since the last drop, and back to ``learning_steps`` after.
+    ``transitions`` transitions since the last drop, and back to its own value after.
     """
 
-    def __init__(self, buffer, transitions: int, *, learning_steps: int, episode_steps: int,
-                 drops: Callable[[], list]):
-        self.buffer, self.learning_steps, self.drops = buffer, learning_steps, drops
-        self.episode_steps = episode_steps
+    def __init__(self, buffer, transitions: int, *, episode_steps: int, drops: Callable[[], list]):
+        self.buffer, self.drops, self.episode_steps = buffer, drops, episode_steps
         # a buffer smaller than the refill is refilled when full
         self.transitions = min(int(transitions), buffer.storage.max_size * episode_steps)
         self.trainer: Trainer | None = None
+        self.learning_steps: int | None = None   # the Trainer's own L, read at register
         self.was_refilling = False
 
     def stored(self) -> int:
@@ -166,7 +165,7 @@ class ReplayRefill(TrainerHookBase):
         return batch
 
     def register(self, trainer: Trainer, name: str = "replay_refill"):
-        self.trainer = trainer
+        self.trainer, self.learning_steps = trainer, trainer.optim_steps_per_batch
         trainer.register_op("batch_process", self)
 
 
