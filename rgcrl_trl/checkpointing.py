@@ -106,7 +106,8 @@ def load_checkpoint(path: str | Path, kind: str | None = "checkpoint") -> dict:
 
 def load_policy_weights(path: str | Path) -> dict:
     """``{"config", "actor", "normalizer", "loss", "env_steps"}``: the state dicts of a run's
-    networks and the env steps it was trained for, from its final ``checkpoint.pt``, from a
+    networks and the env steps it was trained for (and ``"replay_dropped"`` where its replay
+    buffer was dropped on the way), from its final ``checkpoint.pt``, from a
     released policy (no ``"loss"``) or from the ``state.pt`` of a run in progress or stopped
     (the networks as they are at that point: ``trainer.loss_module`` holds the actor's weights
     under ``actor_network_params.``). Read with ``weights_only=True``."""
@@ -123,7 +124,8 @@ def load_policy_weights(path: str | Path) -> dict:
         raise ValueError(f"{str(path)!r}: its loss module holds no actor_network_params")
     return {"config": ckpt["config"], "actor": actor,
             "normalizer": trainer.get("normalizer", {}), "loss": loss,
-            "env_steps": int(trainer["state"]["collected_frames"])}
+            "env_steps": int(trainer["state"]["collected_frames"]),
+            **({REPLAY_DROPPED: ckpt[REPLAY_DROPPED]} if ckpt.get(REPLAY_DROPPED) else {})}
 
 
 def load_policy(path, env=None):

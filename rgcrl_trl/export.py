@@ -5,7 +5,8 @@
 
 A policy file holds only what acting needs: the actor's and the input normaliser's state
 dicts, the run's config (task, method sections, attack budget), the commit that trained it,
-its env steps and, when given, the Table II figures of its evaluation. No optimiser, critic or
+its env steps, where its replay buffer was dropped if it was (a run resumed from a portable
+state, ``rgcrl_trl.checkpointing``) and, when given, the Table II figures of its evaluation. No optimiser, critic or
 replay state: tens of kB to a few hundred, not the checkpoint's megabytes.
 
 It loads like a checkpoint: ``rgcrl_trl.evaluate.load_policy(path)`` and the evaluation CLI
@@ -23,8 +24,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from rgcrl_trl.checkpointing import (CHECKPOINT_FORMAT, atomic_torch_save,
-                                     load_policy_weights)
+from rgcrl_trl.checkpointing import (CHECKPOINT_FILE, CHECKPOINT_FORMAT, REPLAY_DROPPED,
+                                     atomic_torch_save, load_policy_weights)
 from rgcrl_trl.protocol import attacked_at
 
 __all__ = ["export_policy", "code_commit", "policy_summary", "write_index"]
@@ -66,6 +67,15 @@ def policy_summary(result: dict) -> dict:
     return out
 
 
+def _summary_drops(src: str | Path) -> list:
+    """The drops recorded in the ``summary.json`` beside a ``checkpoint.pt``: a run finished
+    by code older than 2026-12-18 recorded them there only, not in its checkpoint."""
+    summary = Path(src).with_name("summary.json")
+    if Path(src).name != CHECKPOINT_FILE or not summary.is_file():
+        return []
+    return json.loads(summary.read_text()).get(REPLAY_DROPPED, [])
+
+
 def export_policy(src: str | Path, dst: str | Path, *, commit: str | None = None,
                   evaluation: dict | None = None) -> dict:
     """Write the policy file ``dst`` from a run's ``checkpoint.pt`` or ``state.pt``.
@@ -81,6 +91,9 @@ def export_policy(src: str | Path, dst: str | Path, *, commit: str | None = None
         raise ValueError(f"{str(src)!r} records no commit; pass commit= (the run's code)")
     meta = {"task": config["env"]["task"], "method": _method(config),
             "seed": config["env"]["seed"], "commit": commit, "env_steps": weights.get("env_steps")}
+    dropped = weights.get(REPLAY_DROPPED) or _summary_drops(src)
+    if dropped:   # not the uninterrupted run: the release says where its buffer was dropped
+        meta[REPLAY_DROPPED] = dropped
     if evaluation is not None:
         meta["evaluation"] = policy_summary(evaluation)
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
@@ -100,7 +113,10 @@ with `torch.load(weights_only=True)`). Written by `python -m rgcrl_trl.export`; 
 (100 test episodes, test seed 123456 + seed, the attack of `recipes/config_<method>.yaml` at
 the time of export; robustness = mean over steps of Eq. 4). A `*_partial.pt` file holds the
 networks of a run that had not finished (its `state.pt`; the env steps say how far): not a
-Table II policy. `adversaries/<task>/x<budget scale>_<reward>[_<map>]/<victim>.pt` are learned
+Table II policy. The commit is the code that finished the run. "buffer dropped at N": the run
+was resumed from a portable state at env step N, without its replay buffer, so it is not the
+uninterrupted run (docs/RESULTS.md's runs table gives each run's history and commits).
+`adversaries/<task>/x<budget scale>_<reward>[_<map>]/<victim>.pt` are learned
 adversaries (`recipes/adversary.py`, method `adversary`, trained by
 `sota-check/adversaries.py` against `models/<task>/<victim>.pt`); test a victim under one
 with `--attack learned:<file>` at the budget scale it was trained at.
@@ -129,8 +145,10 @@ def write_index(models_dir: str | Path) -> Path:
             return fmt.format(e[key]) if e.get(key) is not None else "-"
         budget = (f"{e.get('attack')}, {e.get('delta_m')} / {e.get('delta_a')}"
                   if "attack" in e else "-")
+        steps = str(m["env_steps"]) + "".join(
+            f" (buffer dropped at {d['env_steps']})" for d in m.get(REPLAY_DROPPED, []))
         rows.append(f"| `{path.relative_to(root)}` | {m['task']} | {m['method']} | {m['seed']} "
-                    f"| `{m['commit']}` | {m['env_steps']} | {f('clean_success')} "
+                    f"| `{m['commit']}` | {steps} | {f('clean_success')} "
                     f"| {f('attacked_success')} | {f('robustness', '{:.4f}')} | {budget} |")
     out = root / "README.md"
     out.write_text(INDEX_HEAD + "\n".join(rows) + "\n")

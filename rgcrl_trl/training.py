@@ -31,8 +31,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase
 
-from rgcrl_trl.checkpointing import (CHECKPOINT_FORMAT, STATE_FILE, atomic_torch_save,  # noqa: F401
-                                     atomic_write_json, load_checkpoint)
+from rgcrl_trl.checkpointing import (CHECKPOINT_FORMAT, REPLAY_DROPPED, STATE_FILE,  # noqa: F401
+                                     atomic_torch_save, atomic_write_json, load_checkpoint)
 from rgcrl_trl.logger import cfg_to_dict  # noqa: F401 (a public name here before)
 from rgcrl_trl.rollouts import evaluate_policy
 from rgcrl_trl.steppers import SummedLossStepper  # noqa: F401 (a public name here before)
@@ -314,8 +314,11 @@ class FinalArtifacts(TrainerHookBase):
         final = self.final_eval() if self.final_eval is not None else {}
         final_eval_s = time.perf_counter() - t_final
         counters = self.counters() if self.counters is not None else {}
+        dropped = getattr(getattr(self.evaluation, "run_state", None), "replay_dropped", None)
         ckpt = {"format": CHECKPOINT_FORMAT, "config": self.config, "counters": counters,
                 "commit": self.commit,
+                # resumed from a portable state (rgcrl_trl.checkpointing): a release says so
+                **({REPLAY_DROPPED: dropped} if dropped else {}),
                 **{name: m.state_dict() for name, m in self.modules.items()}}
         atomic_torch_save(ckpt, self.run_dir / "checkpoint.pt")
         self.summary = {
@@ -331,9 +334,8 @@ class FinalArtifacts(TrainerHookBase):
             "checkpoint": str(self.run_dir / "checkpoint.pt"),
             "commit": self.commit,   # the code of the process that finished the run
         }
-        dropped = getattr(getattr(self.evaluation, "run_state", None), "replay_dropped", None)
-        if dropped:   # resumed from a portable state (rgcrl_trl.checkpointing)
-            self.summary["replay_dropped"] = dropped
+        if dropped:
+            self.summary[REPLAY_DROPPED] = dropped
         atomic_write_json(self.summary, self.run_dir / "summary.json")
         self.completed = True
         if not self.keep_state:

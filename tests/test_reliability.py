@@ -473,6 +473,22 @@ def test_a_run_resumed_without_its_buffer_refills_it_before_learning_again(tmp_p
     assert summary["counters"]["optim_steps"] == 4 * 3 + 3 * 3
     assert summary[REPLAY_DROPPED] == [{"env_steps": 200, "transitions": 200,
                                         "refill_transitions": 100, "learning_resumed_at": 300}]
+    # its release says so: the checkpoint carries the record into the policy file and the index
+    # (and a checkpoint of older code, which has it only in summary.json, is read from there)
+    from rgcrl_trl.export import export_policy, write_index
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert ckpt[REPLAY_DROPPED] == summary[REPLAY_DROPPED]
+    models = tmp_path / "models"
+    meta = export_policy(run / "checkpoint.pt", models / "Reach" / "td3_her_s0.pt", commit="abc1234")
+    del ckpt[REPLAY_DROPPED]
+    (run / "old_code").mkdir()
+    torch.save(ckpt, run / "old_code" / "checkpoint.pt")
+    (run / "old_code" / "summary.json").write_text(json.dumps(summary))
+    old = export_policy(run / "old_code" / "checkpoint.pt", models / "Reach" / "td3_her_s1.pt",
+                        commit="abc1234")
+    assert meta[REPLAY_DROPPED] == old[REPLAY_DROPPED] == summary[REPLAY_DROPPED]
+    assert torch.load(models / "Reach" / "td3_her_s0.pt", weights_only=True)[REPLAY_DROPPED]
+    assert "| 400 (buffer dropped at 200) |" in write_index(models).read_text()
     # an exact resume of a run that kept its buffer never refills, whatever the setting
     done = recipe.main([*base, "resume=true", "collector.epochs=5", "replay.refill_transitions=100"])
     out = capsys.readouterr().out
