@@ -6,8 +6,9 @@
 A policy file holds only what acting needs: the actor's and the input normaliser's state
 dicts, the run's config (task, method sections, attack budget), the commit that trained it,
 its env steps, where its replay buffer was dropped if it was (a run resumed from a portable
-state, ``rgcrl_trl.checkpointing``) and, when given, the Table II figures of its evaluation. No optimiser, critic or
-replay state: tens of kB to a few hundred, not the checkpoint's megabytes.
+state, ``rgcrl_trl.checkpointing``) and, when given, the Table II figures of its evaluation.
+No optimiser, critic or replay state: tens of kB to a few hundred, not the checkpoint's
+megabytes.
 
 It loads like a checkpoint: ``rgcrl_trl.evaluate.load_policy(path)`` and the evaluation CLI
 (``python -m rgcrl_trl.evaluate models/Reach/rgcrl_s0.pt --attack mixed``), both with
