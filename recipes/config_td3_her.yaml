@@ -1,9 +1,13 @@
 # TD3-HER (Fujimoto et al. 2018 + Andrychowicz et al. 2017), hyper-parameters of Table I.
 # Override any field on the command line:  python recipes/td3_her.py env.task=Push collector.epochs=200
+protocol: paper            # training protocol: "paper" (Table I, these defaults) | "tuned" (recipes/protocols/tuned.yaml,
+                           # applied on top of these defaults, before the command line's overrides)
 env:
   task: Reach              # "Reach" | "Push" | "PickAndPlace" | any panda-gym id
   episode_steps: 50        # fixed episode length (paper: 50); success does not end an episode
   seed: 0                  # seeds torch, the simulator and the evaluation env (seed + 10000)
+  grasp_start: 0.0         # share of training episodes that start with the cube grasped (PickAndPlace only;
+                           # HER paper Sec. 4.1's curriculum, a departure from this paper; test episodes never do)
 collector:
   epochs: 10               # paper: Reach 10, Push 200, PickAndPlace 800
   episodes_per_epoch: 50   # paper: 1 epoch = 50 episodes

@@ -37,14 +37,55 @@ def _load_yaml(path: Path) -> DictConfig:
     return OmegaConf.merge(_load_yaml(path.parent / parent), cfg)
 
 
+#: protocol layers live in this folder beside the recipe configs: ``protocols/<name>.yaml``
+PROTOCOL_DIR = "protocols"
+
+
+def protocols(config_path: str | Path) -> list[str]:
+    """The training protocols a recipe config accepts: ``paper`` (its own defaults) and
+    every ``protocols/<name>.yaml`` beside it."""
+    folder = Path(config_path).parent / PROTOCOL_DIR
+    return ["paper"] + sorted(p.stem for p in folder.glob("*.yaml"))
+
+
+def _apply_protocol(base: DictConfig, config_path: Path, name) -> DictConfig:
+    """Merge the protocol layer ``name`` onto ``base``.
+
+    One layer serves every method: a top-level section that this method's config does not
+    have (e.g. ``rgcac`` for TD3-HER) is skipped; any other unknown key is an error."""
+    if name == "paper":
+        return base
+    valid = protocols(config_path)
+    if name not in valid:
+        raise ConfigError(f"protocol={name!r} is invalid: must be one of {valid}")
+    layer = OmegaConf.load(config_path.parent / PROTOCOL_DIR / f"{name}.yaml")
+    for section in [k for k in layer if k not in base]:
+        layer.pop(section)
+    try:
+        merged = OmegaConf.merge(base, layer)
+    except (ConfigAttributeError, ConfigKeyError) as err:
+        key = getattr(err, "full_key", None) or str(err).splitlines()[0]
+        raise ConfigError(f"protocol {name!r} sets unknown config key {key!r}") from None
+    merged.protocol = name
+    return merged
+
+
 def load_config(path: str | Path, overrides: Sequence[str] | None = None) -> DictConfig:
-    """Load ``path`` and apply ``overrides`` (``["env.task=Push", ...]``; default: sys.argv)."""
-    base = _load_yaml(Path(path))
+    """Load ``path`` and apply ``overrides`` (``["env.task=Push", ...]``; default: sys.argv).
+
+    A ``protocol=<name>`` override (or the config's ``protocol`` field) first merges the
+    layer ``protocols/<name>.yaml``; the other overrides then apply on top of it."""
+    path = Path(path)
+    base = _load_yaml(path)
     OmegaConf.set_struct(base, True)
     overrides = list(sys.argv[1:] if overrides is None else overrides)
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"override {item!r} is not of the form key=value")
+    chosen = [item.split("=", 1)[1] for item in overrides if item.split("=", 1)[0] == "protocol"]
+    if "protocol" in base:
+        base = _apply_protocol(base, path, chosen[-1] if chosen else base.protocol)
+        overrides = [item for item in overrides if item.split("=", 1)[0] != "protocol"]
     try:
         cfg = OmegaConf.merge(base, OmegaConf.from_dotlist(overrides))
     except (ConfigAttributeError, ConfigKeyError) as err:
@@ -92,6 +133,9 @@ def validate(cfg: DictConfig) -> DictConfig:
                   "eval.every_epochs"):
         v = OmegaConf.select(cfg, field)
         _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, field, v, pos_int)
+    v = cfg.env.get("grasp_start", 0.0)
+    _check(isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 1,
+           "env.grasp_start", v, "must be a share in [0, 1] (0: every episode from the normal reset)")
     L = cfg.collector.learning_steps
     _check(isinstance(L, int) and L >= 0, "collector.learning_steps", L, "must be an int >= 0")
     v = cfg.replay.refill_transitions

@@ -16,6 +16,15 @@ episode is ``("next", "is_success")`` at its last step. Pass ``terminate_on_succ
 to keep panda-gym's behaviour (the episode-storage replay buffer of :mod:`rgcrl_trl.her`
 then refuses the variable-length episodes with a clear error).
 
+Grasp start (``grasp_start=p``, PickAndPlace only; a departure from the paper, off by
+default). With probability ``p`` a reset ends with the cube held between the closed fingers
+at the position panda-gym sampled for it (the arm is placed there by inverse kinematics, the
+fingers close on the cube for two simulator steps). It is the curriculum of the HER paper
+(Andrychowicz et al. 2017, Sec. 4.1), which started half of the training episodes from a
+grasped state. Whether a reset is a grasp start is drawn from that reset's seed, so seeded
+runs and resumed runs repeat exactly. Use it for training envs only: a test env must start
+from panda-gym's own reset.
+
 What this module does not do: it does not normalise observations (that lives in the
 policy/critic input path, :class:`rgcrl_trl.models.InputNormalizer`, so an attack on raw
 observations composes with it) and it does not concatenate observation and goal.
@@ -124,18 +133,21 @@ class SuccessInfoReader(BaseInfoDictReader):
 
 
 class _PandaFixes(gym.Wrapper):
-    """Two fixes to panda-gym v3's ``RobotTaskEnv``.
+    """Two fixes to panda-gym v3's ``RobotTaskEnv``, and the optional grasp start.
 
     * Seeding: its ``reset(seed=None)`` re-seeds the task's goal/object sampler from OS
       entropy (``seeding.np_random(None)``), so episodes after the first are not reproducible
       even when the first reset was seeded. Here every unseeded reset gets a seed drawn from
       a generator that the last seeded reset initialised.
     * Optionally drops ``terminated = is_success`` so episodes keep their fixed length.
+    * With ``grasp_start > 0``, that share of resets ends with the cube grasped
+      (:meth:`_grasp_object`, module docstring).
     """
 
-    def __init__(self, env, terminate_on_success: bool):
+    def __init__(self, env, terminate_on_success: bool, grasp_start: float = 0.0):
         super().__init__(env)
         self.terminate_on_success = terminate_on_success
+        self.grasp_start = float(grasp_start)
         self._seeds = np.random.default_rng()
         self._last_seed: int | None = None   # the seed of the latest reset (for resuming)
         self._replay_seed: int | None = None
@@ -148,7 +160,29 @@ class _PandaFixes(gym.Wrapper):
         else:
             seed = int(self._seeds.integers(2**31 - 1))
         self._last_seed = int(seed)
-        return self.env.reset(seed=seed, options=options)
+        obs, info = self.env.reset(seed=seed, options=options)
+        if self.grasp_start > 0 and is_grasp_start(seed, self.grasp_start):
+            obs, info = self._grasp_object()
+        return obs, info
+
+    def _grasp_object(self):
+        """Close the gripper on the cube where it lies; the observation of that state."""
+        base = self.env.unwrapped
+        robot, sim, task = base.robot, base.sim, base.task
+        target = sim.get_base_position("object")
+        down = np.array([1.0, 0.0, 0.0, 0.0])  # the end-effector orientation panda-gym's ee control uses
+        for _ in range(GRASP_IK_ITERATIONS):  # IK from the neutral pose is approximate: iterate
+            arm = robot.inverse_kinematics(link=robot.ee_link, position=target, orientation=down)[:7]
+            robot.set_joint_angles(np.concatenate([arm, [GRASP_OPEN_FINGER, GRASP_OPEN_FINGER]]))
+        robot.control_joints(np.concatenate([arm, [0.0, 0.0]]))  # hold the arm, close the fingers
+        for _ in range(GRASP_SETTLE_STEPS):
+            sim.step()
+        # the observation RobotTaskEnv.reset would return, from the public getters
+        obs = {"observation": np.concatenate([robot.get_obs(), task.get_obs()]).astype(np.float32),
+               "achieved_goal": task.get_achieved_goal().astype(np.float32),
+               "desired_goal": task.get_goal().astype(np.float32)}
+        info = {"is_success": task.is_success(obs["achieved_goal"], task.get_goal())}
+        return obs, info
 
     def get_rng_state(self) -> dict:
         return {"seeds": self._seeds.bit_generator.state, "last_seed": self._last_seed}
@@ -163,6 +197,21 @@ class _PandaFixes(gym.Wrapper):
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         return obs, reward, terminated and self.terminate_on_success, truncated, info
+
+
+#: grasp start: IK iterations, each finger's opening while the arm is placed (m, the cube's
+#: half-width), simulator steps for the closing fingers to settle on the cube
+GRASP_IK_ITERATIONS = 5
+GRASP_OPEN_FINGER = 0.02
+GRASP_SETTLE_STEPS = 2
+
+
+def is_grasp_start(reset_seed: int, share: float) -> bool:
+    """Whether the reset seeded with ``reset_seed`` is a grasp start, for a ``share`` of resets.
+
+    Drawn from its own stream of the reset's seed (not from the goal sampler), so the goals
+    and object positions are those of the normal reset with the same seed."""
+    return bool(np.random.default_rng([int(reset_seed), 1]).random() < share)
 
 
 @contextlib.contextmanager
@@ -199,6 +248,7 @@ def make_env(
     max_episode_steps: int = EPISODE_STEPS,
     terminate_on_success: bool = False,
     reward_type: str | None = None,
+    grasp_start: float = 0.0,
     device: str | torch.device = "cpu",
 ) -> GymWrapper:
     """Build a panda-gym task as a TorchRL env (see the module docstring for the episode rule).
@@ -209,6 +259,8 @@ def make_env(
         max_episode_steps: fixed episode length (default 50, as in the paper).
         terminate_on_success: keep panda-gym's early termination on success.
         reward_type: ``"sparse"`` or ``"dense"``; ``None`` keeps the id's own type.
+        grasp_start: share of resets that start with the cube grasped (module docstring;
+            PickAndPlace-like tasks only, for training envs only).
 
     :func:`goal_reward_fn` gives the :class:`GoalReward` equal to the task's ``compute_reward``.
     """
@@ -219,15 +271,32 @@ def make_env(
         )
     if not (isinstance(max_episode_steps, int) and max_episode_steps > 0):
         raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}")
+    if not (isinstance(grasp_start, (int, float)) and 0.0 <= grasp_start <= 1.0):
+        raise ValueError(f"grasp_start must be a share in [0, 1], got {grasp_start!r}")
     kwargs = {} if reward_type is None else {"reward_type": reward_type}
     with _quiet_c_stdout():
         genv = gym.make(gym_id, max_episode_steps=max_episode_steps, **kwargs)
-    genv = _PandaFixes(genv, terminate_on_success)
+    if grasp_start > 0 and not _can_grasp(genv.unwrapped):
+        genv.close()
+        raise ValueError(f"grasp_start={grasp_start!r} needs a task with a free gripper and an "
+                         f"object (PickAndPlace); {gym_id} has none")
+    genv = _PandaFixes(genv, terminate_on_success, grasp_start)
     env = GymWrapper(genv, device=device)
     env.set_info_dict_reader(SuccessInfoReader())
     if seed is not None:
         env.set_seed(int(seed))
     return env
+
+
+def _can_grasp(base) -> bool:
+    """A free gripper and one body named ``"object"`` (PickAndPlace; not Push, Slide, Stack)."""
+    if base.robot.block_gripper:
+        return False
+    try:
+        base.sim.get_base_position("object")
+    except KeyError:
+        return False
+    return True
 
 
 def _panda_fixes(env) -> _PandaFixes:

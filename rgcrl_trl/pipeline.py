@@ -64,9 +64,11 @@ def eval_seed(cfg) -> int:
 
 
 def make_envs(cfg):
-    """``(train_env, eval_env)``; the evaluation env has its own seed."""
+    """``(train_env, eval_env)``; the evaluation env has its own seed and always starts from
+    panda-gym's reset (``env.grasp_start`` applies to the training env only)."""
     T = cfg.env.episode_steps
-    env = make_env(cfg.env.task, seed=cfg.env.seed, max_episode_steps=T)
+    env = make_env(cfg.env.task, seed=cfg.env.seed, max_episode_steps=T,
+                   grasp_start=cfg.env.get("grasp_start", 0.0))
     eval_env = make_env(cfg.env.task, seed=eval_seed(cfg), max_episode_steps=T)
     return env, eval_env
 
