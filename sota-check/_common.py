@@ -1,4 +1,5 @@
-"""Shared driver of the sota-check scripts: run a recipe on seeds, append to report.md."""
+"""Shared driver of the sota-check scripts: run a recipe on seeds, append to the report
+(docs/sota-check/report.md)."""
 from __future__ import annotations
 
 import argparse
@@ -11,7 +12,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-REPORT = Path(__file__).resolve().parent / "report.md"
+REPORT = ROOT / "docs" / "sota-check" / "report.md"
 
 
 def run_check(recipe: str, task: str, threshold: float, extra: dict | None = None) -> None:

@@ -10,7 +10,7 @@ the run ends with its full env-step count and a loadable final checkpoint and, u
 ``--no-reference``, that its weights equal those of an uninterrupted run with the same seed.
 It reports, per kill, the env steps reached (read from the progress bar), the env steps the
 next process resumed from (``[resume]`` line), the steps lost, and the time from the start of
-the next process to its ``[resume]`` line; and appends a summary to sota-check/report.md.
+the next process to its ``[resume]`` line; and appends a summary to docs/sota-check/report.md.
 """
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-REPORT = Path(__file__).resolve().parent / "report.md"
+REPORT = ROOT / "docs" / "sota-check" / "report.md"
 BUDGET = ["collector.epochs=8", "collector.episodes_per_epoch=5", "collector.learning_steps=10",
           "eval.episodes=2", "eval.final_episodes=5", "replay.batch_size=64", "threads=1",
           "logger.backend=wandb", "logger.progress_bar=true"]

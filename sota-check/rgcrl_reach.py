@@ -3,7 +3,7 @@
     python sota-check/rgcrl_reach.py [--seeds 0,1,2] [extra overrides ...]
 
 Passes when every seed's final clean success rate and success rate under the mixed attack
-are >= 0.95 (paper, Table II: 1.000 / robustness 0.003). Appends to sota-check/report.md.
+are >= 0.95 (paper, Table II: 1.000 / robustness 0.003). Appends to docs/sota-check/report.md.
 """
 import sys
 from pathlib import Path

@@ -3,7 +3,7 @@
     python sota-check/sac_her_reach.py [--seeds 0,1,2] [extra overrides ...]
 
 Runs the recipe once per seed and appends one line per seed, plus a verdict, to
-sota-check/report.md. Passes when every seed's final clean success rate is >= 0.95
+docs/sota-check/report.md. Passes when every seed's final clean success rate is >= 0.95
 (paper, Table II: SAC-HER reaches 100% on Reach). The attacked metrics are in each run's
 summary.json (``final``: eval_attacked/success_rate, eval_attacked/robustness).
 """

@@ -3,7 +3,7 @@
     python sota-check/td3_her_reach.py [--seeds 0,1,2] [extra overrides ...]
 
 Runs the recipe once per seed and appends one line per seed, plus a verdict, to
-sota-check/report.md. Passes when every seed's final clean success rate is >= 0.95
+docs/sota-check/report.md. Passes when every seed's final clean success rate is >= 0.95
 (paper: 100% after 10 epochs).
 """
 import sys

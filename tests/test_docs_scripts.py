@@ -1,4 +1,5 @@
-"""The scripts under docs/ that turn committed records into the figures of docs/RESULTS.md."""
+"""The analysis scripts (sota-check/flips.py, released_compare.py) that turn committed records
+into the tables of docs/results.md."""
 import json
 from pathlib import Path
 
@@ -14,7 +15,7 @@ def script(relpath):
 
 
 def test_sign_test_is_the_exact_two_sided_binomial():
-    flips = script("docs/table2/flips.py")
+    flips = script("sota-check/flips.py")
     assert flips.sign_test(0, 0) == 1.0
     assert flips.sign_test(5, 0) == pytest.approx(2 / 32)       # 2 * 0.5 ** 5
     assert flips.sign_test(16, 10) == pytest.approx(0.3269, abs=1e-4)  # scipy.stats.binomtest
@@ -32,7 +33,7 @@ def _record(root, run, clean, attacked, scale=1.0):
 
 
 def test_flips_counts_each_episode_pair_and_pools_per_method(tmp_path, capsys):
-    flips = script("docs/table2/flips.py")
+    flips = script("sota-check/flips.py")
     _record(tmp_path, "rgcrl_Push_s0", [1, 1, 0, 1], [0, 1, 1, 0])   # lost 2, gained 1
     _record(tmp_path, "rgcrl_Push_s1", [1, 0], [0, 0])               # lost 1
     _record(tmp_path, "td3_her_Push_s0", [0, 1], [0, 1])             # none
@@ -45,7 +46,7 @@ def test_flips_counts_each_episode_pair_and_pools_per_method(tmp_path, capsys):
 
 
 def test_flips_rejects_a_record_without_the_budget_row(tmp_path):
-    flips = script("docs/table2/flips.py")
+    flips = script("sota-check/flips.py")
     _record(tmp_path, "rgcrl_Push_s0", [1, 0], [1, 0], scale=2.0)
     with pytest.raises(SystemExit, match="no attacked test at the budget"):
         flips.main(["--records", str(tmp_path)])
@@ -62,11 +63,11 @@ def _eval_json(clean, attacked, f):
 
 
 def test_released_compare_reports_figures_and_changed_episodes(tmp_path, capsys):
-    """docs/table2/released/compare.py: released figures (the file's metadata) against the
+    """sota-check/released_compare.py: released figures (the file's metadata) against the
     re-evaluation, and the episodes that changed against the run's record."""
     import torch
 
-    compare = script("docs/table2/released/compare.py")
+    compare = script("sota-check/released_compare.py")
     runs, models, records = tmp_path / "runs", tmp_path / "models", tmp_path / "records"
     record = _eval_json([1, 1, 0, 1], [1, 0, 0, 1], [0.1, 0.2, 0.3, 0.4])
     now = _eval_json([1, 1, 1, 1], [1, 0, 0, 0], [0.1, 0.2, 0.3, 0.5])

@@ -1,6 +1,6 @@
 """Print the attack frontier of ``benchmarks/attack_frontier.py --json`` as one markdown table.
 
-    python docs/frontier_table.py docs/attacks_frontier.json [more.json ...]
+    python benchmarks/frontier_table.py docs/attacks_frontier.json [more.json ...]
 
 One row per attack variant, one column pair per (task, policy): mean f as a fraction of the
 exact vertex optimum, and CPU ms per batch of 256.

@@ -1,7 +1,7 @@
 """A copy of a released policy with its actor's weights perturbed at float32 rounding scale,
 to measure how far an evaluation's outcomes depend on the last bits of the arithmetic:
 
-    python docs/table2/released/perturb.py models/Push/td3_her_s0.pt /tmp/td3_s0_perturbed.pt
+    python sota-check/released_perturb.py models/Push/td3_her_s0.pt /tmp/td3_s0_perturbed.pt
     python -m rgcrl_trl.evaluate /tmp/td3_s0_perturbed.pt --episodes 100 --seed 123456 \
         --threads 1 --json /tmp/td3_s0_perturbed.json
 

@@ -1,6 +1,6 @@
 """Markdown table of a run's learning curve in windows of epochs (the RESULTS.md Push tables):
 
-    python docs/curves/summarize.py docs/curves/rgcrl_Push_s0.json --window 10
+    python sota-check/curves_summarize.py docs/curves/rgcrl_Push_s0.json --window 10
 
 For every window: mean and range of the clean test success and, where the run evaluated under
 the attack, the mean attacked success, the mean robustness (Eq. 4) and the last lambda.

@@ -1,7 +1,7 @@
 """Fig. 3-style PNG (clean test success per epoch) of runs outside a sweep, e.g. the partial
 Push runs:
 
-    python docs/curves/plot.py docs/curves/push.png Push \
+    python sota-check/curves_plot.py docs/curves/push.png Push \
         td3_her=docs/curves/td3_her_Push_s0.json rgcrl=docs/curves/rgcrl_Push_s0.json
 
 Each ``method=file`` is a run's ``progress.json`` (or a copy); one seed per method.

@@ -1,6 +1,6 @@
 """Does the Table II attack lower a method's success beyond the test's noise? Episode by episode.
 
-    python docs/table2/flips.py [--records docs/runs] [--task Push]
+    python sota-check/flips.py [--records docs/runs] [--task Push]
 
 The clean and the attacked test of a run play the same episodes (same test seed), so each
 episode is a pair. Per run and pooled per method, it prints how many clean successes the attack

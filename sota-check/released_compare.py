@@ -2,7 +2,7 @@
 evaluation it was released with: the Table II figures in the file's metadata and, where the run
 has a record (``docs/runs/<run>/eval_mixed.json``), episode by episode.
 
-    python docs/table2/released/compare.py [--runs docs/table2/released/runs] [--models models]
+    python sota-check/released_compare.py [--runs docs/table2/released/runs] [--models models]
         [--records docs/runs]
 
 Prints one markdown row per policy: clean success, attacked success and f (Eq. 4) at the
@@ -21,8 +21,7 @@ from rgcrl_trl.export import policy_summary
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    here = Path(__file__).resolve().parent
-    p.add_argument("--runs", default=str(here / "runs"))
+    p.add_argument("--runs", default="docs/table2/released/runs")
     p.add_argument("--models", default="models")
     p.add_argument("--records", default="docs/runs")
     args = p.parse_args(argv)
