@@ -1,7 +1,7 @@
-"""torch.compile of one black-box BO iteration (docs/BENCHMARKS.md, "Levers"): eager vs compiled
+"""torch.compile of one black-box BO iteration (docs/benchmarks.md, "Levers"): eager vs compiled
 time for the 8 iterations of I = 10 at Push dimensions (N = C = 256, two 18-wide balls), on
 random probes, and whether the picked candidates agree. The uniform draws are made outside
-(they stay eager in any case). Measured, not adopted: 0.83x for 20 s of compilation.
+(they stay eager in any case). Measured, not adopted (docs/benchmarks.md).
 
     python benchmarks/bench_blackbox_compile.py
 """

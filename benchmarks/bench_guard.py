@@ -2,8 +2,8 @@
 
     python benchmarks/bench_guard.py [--repeats 300]
 
-``NonFiniteGuard`` checks every gradient before each optimiser step. Until session 7 it ran
-``torch.isfinite(p.grad).all()`` on every parameter; now ``safety._first_nonfinite_grad``
+``NonFiniteGuard`` checks every gradient before each optimiser step. A plain check runs
+``torch.isfinite(p.grad).all()`` on every parameter; ``safety._first_nonfinite_grad``
 takes one ``torch.nn.utils.get_total_norm`` over all of them and scans per parameter only
 when that norm is not finite. This times both, in one process, on the gradients of one TD3
 learning step on PickAndPlace (twin critics and actor of the recipes, batch 256, 1 thread),

@@ -9,8 +9,8 @@ the simulator while the trainer learns. Reports wall-clock env steps per second 
 of the first episode to the end of the last (``bench_training.recipe_loop``), so the gain is
 what a second free core buys. Needs 2 free cores to mean anything.
 
-This is a measurement, not a supported mode (``docs/BENCHMARKS.md``, "Collection overlapped
-with learning"): the worker's policy gets new weights through shared memory as soon as the
+This is a measurement, not a supported mode (``docs/benchmarks.md``, "Levers";
+``docs/log/benchmarks-notebook.md``, "Collection overlapped with learning"): the worker's policy gets new weights through shared memory as soon as the
 trainer publishes them, so an episode can be collected by two successive policies; the input
 normaliser is registered on a wrapper here so that its statistics travel with the weights;
 and the run's ``state.pt`` cannot hold the worker env's goal-sampler state (the wrapper

@@ -1,4 +1,4 @@
-"""Training-speed table of issue #7: every figure a ratio taken in one run, on one machine.
+"""Training-speed table (docs/benchmarks.md): every figure a ratio taken in one run, on one machine.
 
     python benchmarks/bench_training.py            # full table (~10 min on a shared 2-core box)
     python benchmarks/bench_training.py --short    # quick check (~3-5 min; loops of 10 episodes)
@@ -22,8 +22,8 @@ Sections (each prints one markdown table; ``--only`` picks some):
 ``compile``  (opt-in) ``torch.compile`` of the critic loss: compile time, and its CPU
              time against the same code run eagerly.
 
-Speeds are ratios against a baseline measured in the same run (the machine is shared; GUIDE
-Sec. 4). ``--threads`` (default 1) is torch's thread count everywhere. CPU seconds
+Speeds are ratios against a baseline measured in the same run (on a shared machine an
+absolute time moves with the load; a ratio taken in one run does much less). ``--threads`` (default 1) is torch's thread count everywhere. CPU seconds
 (``time.process_time``) are given beside wall time: on a shared machine they are the better
 estimate of what a run costs on a quiet one.
 
@@ -206,7 +206,7 @@ def update_variants() -> list[tuple[str, str]]:
     """The baseline (TorchRL's TD3 as it ships), the TD3-HER step with TorchRL's SoftUpdate
     (the PolyakUpdate lever), and the two recipes' learning steps."""
     return [("td3", "torchrl TD3Loss + TD3OptimizationStepper"),
-            ("td3", "GoalConditionedTD3Loss + fused Adam, TorchRL SoftUpdate (before 2026-12-16)"),
+            ("td3", "GoalConditionedTD3Loss + fused Adam, TorchRL SoftUpdate (no PolyakUpdate)"),
             ("td3", "GoalConditionedTD3Loss + fused Adam (TD3-HER recipe)"),
             ("rgcac", "RGCACLoss + RGCACOptimizationStepper + fused Adam (RGCRL recipe)")]
 

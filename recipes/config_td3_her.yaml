@@ -17,7 +17,7 @@ replay:
   relabel_ratio: 0.8       # share of relabelled goals (k = 4)
   refill_transitions: 25000  # after a resume from a portable state (replay buffer dropped): env steps collected
                            # with the restored policy before learning goes on (0: learn from the first episode on,
-                           # which made a late run forget, docs/RESULTS.md); no effect on a run that kept its buffer
+                           # which made a late run forget, docs/results.md); no effect on a run that kept its buffer
 optim:
   lr_actor: 1.0e-3         # Table I, l_a
   lr_critic: 1.0e-3        # Table I, l_c
@@ -38,10 +38,10 @@ eval:
 attack:                    # the mixed attack (Eq. 3): every method is evaluated under it each epoch
                            # (eval_attacked/*); RGCRL also trains against it (loss side)
   delta_m: 0.0015          # L1 budget of ||Delta^m - 1||_1: TD3-HER's Reach robustness under this mixed attack is ~0.095,
-                           # the paper's (recalibrated for the vertex white-box, docs/RESULTS.md; 0.002 with the old J=10 Lagrangian one)
+                           # the paper's (calibration: docs/results.md, "The attack budget")
   delta_a: 0.0015          # L1 budget of ||Delta^a||_1, raw observation units (calibrated likewise)
   omega: 0.1               # Table I, probability of the black-box attack
-  whitebox_steps: 1        # J (paper: not given); with the vertex rule and 2 starts, 1 step reaches 0.91-0.94 of the exact optimum (docs/attacks.md)
+  whitebox_steps: 1        # J (paper: not given): 1 vertex step from each of the 2 starts (strength and cost: docs/attacks.md)
   whitebox_restarts: 2     # independent random starts per state, the best kept (step_rule=frank_wolfe; paper: not given)
   step_rule: frank_wolfe   # white-box step: "frank_wolfe" (vertex of each ball along grad f, best iterate kept; docs/attacks.md) |
                            # "jacobian" (exact optimum of the linearised f over the vertices, from the policy's Jacobian) |
@@ -64,4 +64,4 @@ checkpoint:
   every_epochs: 1          # write <out_dir>/<exp_name>/state.pt (everything needed to resume) every this many epochs
   keep_state: false        # keep state.pt (replay buffer included) after the run completes
 resume: false              # continue the killed / stopped run in <out_dir>/<exp_name> from its state.pt
-threads: 1                 # torch.set_num_threads (2 threads oversubscribed a shared 2-core machine: 3.5 vs ~65 env steps/s, docs/RESULTS.md)
+threads: 1                 # torch.set_num_threads (one per run: several runs share the cores, and more threads oversubscribe them)

@@ -208,10 +208,10 @@ def config_differences(saved: dict, current: dict) -> list[str]:
 def migrate_trainer_state(saved: dict, trainer: Trainer) -> dict:
     """Bring a ``state.pt`` trainer section written by an older rgcrl-trl to today's layout.
 
-    Known change: from 2026-12-07 to 2026-12-16 (up to commit b556c9a) the dual step of
-    Eq. 26 was a ``dual_variable_step`` Trainer hook with its own optimiser state, and the
-    loss-side attack an ``optim_batch_op0`` hook with a call counter; both are back in the
-    RGCAC stepper (``optimizer_lambda``; the counter is the stepper's ``update_counter``).
+    Known change: in the older layout the dual step of Eq. 26 is a ``dual_variable_step``
+    Trainer hook with its own optimiser state, and the loss-side attack an
+    ``optim_batch_op0`` hook with a call counter; today both live in the RGCAC stepper
+    (``optimizer_lambda``; the counter is the stepper's ``update_counter``).
     Anything else missing is reported by name rather than as a ``KeyError`` from inside
     torchrl.
     """

@@ -1,7 +1,7 @@
 """Released policies: a trained actor as a small file anyone can evaluate, attack or fine-tune.
 
     python -m rgcrl_trl.export runs/sweep/rgcrl_Reach_s0/checkpoint.pt models/Reach/rgcrl_s0.pt \
-        [--commit 889506c] [--eval runs/sweep/rgcrl_Reach_s0/eval_mixed.json]
+        [--commit <sha>] [--eval runs/sweep/rgcrl_Reach_s0/eval_mixed.json]
 
 A policy file holds only what acting needs: the actor's and the input normaliser's state
 dicts, the run's config (task, method sections, attack budget), the commit that trained it,
@@ -70,7 +70,7 @@ def policy_summary(result: dict) -> dict:
 
 def _summary_drops(src: str | Path) -> list:
     """The drops recorded in the ``summary.json`` beside a ``checkpoint.pt``: a run finished
-    by code older than 2026-12-18 recorded them there only, not in its checkpoint."""
+    before checkpoints carried ``replay_dropped`` recorded them there only."""
     summary = Path(src).with_name("summary.json")
     if Path(src).name != CHECKPOINT_FILE or not summary.is_file():
         return []
@@ -116,13 +116,13 @@ the time of export; robustness = mean over steps of Eq. 4). A `*_partial.pt` fil
 networks of a run that had not finished (its `state.pt`; the env steps say how far): not a
 Table II policy. The commit is the code that finished the run. "buffer dropped at N": the run
 was resumed from a portable state at env step N, without its replay buffer, so it is not the
-uninterrupted run (docs/RESULTS.md's runs table gives each run's history and commits).
+uninterrupted run (docs/runs.md gives each run's commits and history).
 `adversaries/<task>/x<budget scale>_<reward>[_<map>]/<victim>.pt` are learned
 adversaries (`recipes/adversary.py`, method `adversary`, trained by
 `sota-check/adversaries.py` against `models/<task>/<victim>.pt`); test a victim under one
 with `--attack learned:<file>` at the budget scale it was trained at.
 `ablations/<name>/<task>/<method>_s<seed>.pt` are runs outside the Table II protocol (the
-setting `<name>` changed; docs/RESULTS.md has each one's command): not Table II policies, and
+setting `<name>` changed; docs/results.md has each one's command): not Table II policies, and
 `--policies models` does not read them. Table II from these files
 with your checkout's code, without training: `python -m rgcrl_trl.sweep --policies models
 --tasks Reach,Push --seeds 0,1,2,3,4 --out runs/released --episodes 100` (docs/evaluation.md).

@@ -24,7 +24,7 @@ storage plus O(B) here; :class:`HindsightReplayBuffer` (what :func:`make_her_rep
 skips the whole-episode gather and reads the two steps of each episode that relabelling
 needs, O(B), with the same draws and the same result; its storage,
 :class:`~rgcrl_trl.packed_storage.RowPackedTensorStorage`, keeps all keys of a step in one
-row, so each sampled step is one contiguous read (timings: ``docs/BENCHMARKS.md``). On ``extend``
+row, so each sampled step is one contiguous read (timings: ``docs/benchmarks.md``). On ``extend``
 (the inverse pass) it checks that what is written really is whole episodes of length ``T``.
 
 What it does not do: variable-length episodes (an episode that ends before ``T`` steps is

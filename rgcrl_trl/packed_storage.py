@@ -4,7 +4,7 @@ TorchRL's :class:`~torchrl.data.LazyTensorStorage` allocates one tensor per key,
 ``B`` random transitions touches ``B`` random rows of each of the ~17 keys an episode has
 (observation, goals, action, reward, flags, their ``next`` copies): at 1e6 transitions
 these are ~17 cache misses per transition, and HER sampling slows as the buffer grows
-(measured in ``docs/BENCHMARKS.md``). :class:`RowPackedTensorStorage` allocates instead one
+(measured in ``docs/benchmarks.md``). :class:`RowPackedTensorStorage` allocates instead one
 ``uint8`` buffer of shape ``[max_size, *element_shape, row_bytes]`` and exposes every key as a
 typed, strided view into its own byte range of the row. Writes (``set``, ``extend``) go
 through the views as usual, so the storage behaves as a ``LazyTensorStorage``; readers that

@@ -141,7 +141,7 @@ def _first_nonfinite_grad(optimizer: torch.optim.Optimizer, names: dict[int, str
     NaN or inf exactly when some element is, or when finite gradients overflow float32 (then
     the per-parameter scan below finds nothing and the step goes on). ``isfinite(g).all()``
     on every parameter, the scan that names the culprit, runs only when the norm is not
-    finite (its cost: ``docs/BENCHMARKS.md``, session 7)."""
+    finite (its cost: ``docs/benchmarks.md``, "Levers")."""
     grads = [p.grad for group in optimizer.param_groups for p in group["params"]
              if p.grad is not None]
     if not grads or torch.isfinite(torch.nn.utils.get_total_norm(grads)):

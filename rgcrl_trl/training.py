@@ -119,7 +119,7 @@ class ReplayRefill(TrainerHookBase):
 
     Without it the restored networks take their ``L`` learning steps per episode from the
     first episode on, on a buffer of a few episodes: a late run overfits them and forgets
-    what it knew (docs/RESULTS.md, "Resuming without the replay buffer"). A run
+    what it knew (docs/results.md, "Resuming without the replay buffer"). A run
     that never lost its buffer is not touched. The refill's env steps count towards the run's
     total, so the run ends at the same env step with that many fewer learning steps; where the
     refill ended is added to the drop's record (``learning_resumed_at``).

@@ -1,4 +1,4 @@
-"""RGCRL ablations on Reach (issue 17, item 4): which parts matter for robustness and success?
+"""RGCRL ablations on Reach: which parts matter for robustness and success?
 
     python sota-check/ablations.py --dry-run                # print the sweep commands
     python sota-check/ablations.py [--seeds 0,1,2] [--only omega0,beta0.05] [--out runs/ablations]
@@ -20,8 +20,7 @@ Variants (``VARIANTS``):
 * ``beta0.005`` / ``beta0.05``: the constraint's bound (0.015 is the default);
 * ``random_noise``: trained against uniform noise of the same budget instead of an attack;
 * ``robust_goals_desired``: the robustness term and the dual step on the transitions that
-  kept their own goal only (``rgcac.robust_goals=desired``; added in session 8, after the
-  first nine variants were started).
+  kept their own goal only (``rgcac.robust_goals=desired``).
 
 ``--task Push --epochs 200`` runs the same variants on Push (the Table I epochs there).
 """

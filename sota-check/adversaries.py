@@ -1,4 +1,4 @@
-"""Learned adversaries against the released policies (issue 17, item 2), trained and released.
+"""Learned adversaries against the released policies (SA-MDP style), trained and released.
 
     python sota-check/adversaries.py --dry-run                       # print the commands
     python sota-check/adversaries.py [--task Reach] [--victims td3_her_s0,rgcrl_s0]

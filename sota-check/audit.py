@@ -1,4 +1,4 @@
-"""Gradient-masking audit (issue 17, item 3): every released policy of a task under every
+"""Gradient-masking audit: every released policy of a task under every
 attack, one table.
 
     python sota-check/audit.py --task Reach --dry-run

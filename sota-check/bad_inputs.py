@@ -1,4 +1,4 @@
-"""Print the error each bad input gets (issue 8's list), as a markdown table.
+"""Print the error each bad input gets (config, checkpoint and CLI mistakes), as a markdown table.
 
     python sota-check/bad_inputs.py
 

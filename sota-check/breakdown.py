@@ -1,4 +1,4 @@
-"""Breakdown curves (issue 15, item 3; issue 17, item 3): success and robustness of every
+"""Breakdown curves: success and robustness of every
 released policy of a task against the budget multiple, under one attack.
 
     python sota-check/breakdown.py --task Reach --attack strongest --scales 1,2,4,8,16,32 --dry-run

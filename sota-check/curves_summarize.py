@@ -1,4 +1,4 @@
-"""Markdown table of a run's learning curve in windows of epochs (the RESULTS.md Push tables):
+"""Markdown table of a run's learning curve in windows of epochs (the curve tables of docs/results.md):
 
     python sota-check/curves_summarize.py docs/curves/rgcrl_Push_s0.json --window 10
 

@@ -1,4 +1,4 @@
-"""Where RGCRL's constraint is enforced vs where it is tested (issue 15's Push finding).
+"""Where RGCRL's constraint is enforced vs where it is tested (the Push finding of docs/results.md).
 
     python sota-check/goal_shift.py models/Push/rgcrl_s0.pt models/Push/td3_her_s0.pt [--episodes 8]
 

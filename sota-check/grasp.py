@@ -1,9 +1,9 @@
-"""Which PickAndPlace goals a policy solves (issue 15, item 5: why a method sits far below the
-paper): success split by the goal's height above the table, and whether the object was lifted.
+"""Which PickAndPlace goals a policy solves (why a method may sit far below the paper):
+success split by the goal's height above the table, and whether the object was lifted.
 
     python sota-check/grasp.py --task PickAndPlace [--methods rgcrl] [--seeds 0]
         [--episodes 100] [--json docs/saturation/PickAndPlace_grasp.json]
-    python sota-check/grasp.py --paths 3900236:docs/curves/state/3900236/rgcrl_PickAndPlace_s0.pt
+    python sota-check/grasp.py --paths REV:docs/curves/state/<commit>/rgcrl_PickAndPlace_s0.pt
 
 panda-gym's PickAndPlace puts 30 % of its goals on the table and the others uniformly up to
 0.2 m above it (``PickAndPlace._sample_goal``); success is a distance below 0.05 m. A policy

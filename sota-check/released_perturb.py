@@ -1,9 +1,9 @@
 """A copy of a released policy with its actor's weights perturbed at float32 rounding scale,
 to measure how far an evaluation's outcomes depend on the last bits of the arithmetic:
 
-    python sota-check/released_perturb.py models/Push/td3_her_s0.pt /tmp/td3_s0_perturbed.pt
-    python -m rgcrl_trl.evaluate /tmp/td3_s0_perturbed.pt --episodes 100 --seed 123456 \
-        --threads 1 --json /tmp/td3_s0_perturbed.json
+    python sota-check/released_perturb.py models/Push/td3_her_s0.pt td3_s0_perturbed.pt
+    python -m rgcrl_trl.evaluate td3_s0_perturbed.pt --episodes 100 --seed 123456 \
+        --threads 1 --json td3_s0_perturbed.json
 
 Each weight w of the actor's MLP becomes w * (1 + rel * z), z standard normal (seeded).
 """

@@ -1,10 +1,10 @@
-"""Actor saturation (issue 15, item 5: why a method sits far below the paper): the share of a
+"""Actor saturation (why a method may sit far below the paper): the share of a
 deterministic policy's action components at the bound of its tanh, over clean test episodes.
 
     python sota-check/saturation.py --task Push [--methods td3_her,rgcrl] [--seeds 0]
         [--episodes 10] [--bound 0.99] [--json docs/saturation/Push.json]
-    python sota-check/saturation.py --paths docs/curves/state/3900236/td3_her_PickAndPlace_s0.pt
-    python sota-check/saturation.py --paths 4e8b93f:docs/curves/state/3900236/td3_her_PickAndPlace_s0.pt
+    python sota-check/saturation.py --paths runs/sweep/td3_her_PickAndPlace_s0/state.pt
+    python sota-check/saturation.py --paths REV:docs/curves/state/<commit>/td3_her_PickAndPlace_s0.pt
 
 Each policy (a released ``models/<task>/<method>_s<seed>.pt``, or any checkpoint or state a
 path names; ``REV:PATH`` reads a committed version, e.g. a portable state of a run in

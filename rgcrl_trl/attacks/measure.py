@@ -5,8 +5,8 @@ rolls the policy out in the env to collect a batch of
 ``--batch`` (256) states, runs each attack on that batch (after one warm-up call) and prints,
 per attack, the mean and std of ``f`` over the batch (of the last call), the mean wall time
 per batch over ``--repeats`` calls (at least 20 for ``mixed``), that time as a ratio to one
-batched policy forward pass measured in the same process (the machine-independent number,
-GUIDE Sec. 4), and the number of batched policy calls of one attack call.
+batched policy forward pass measured in the same process (the number that does not depend
+on the machine's load), and the number of batched policy calls of one attack call.
 
 With ``--random-policy`` the actor is freshly initialised and its normaliser is fitted on
 the collected states (so raw budgets meet a realistic input scale); the numbers then say

@@ -3,7 +3,7 @@
 ``Delta* <- black-box attack with probability omega, white-box attack with probability
 1 - omega`` (``omega = 0.1``, Table I).
 
-Where the coin is drawn (the paper does not say; GUIDE Sec. 3):
+Where the coin is drawn (the paper does not say; ``docs/reproduction.md``):
 
 * ``draw="call"`` [default]: one draw per call. Called on a sampled training batch, the whole
   batch gets the same kind (per training batch, as in Algorithm 2 where line 13 runs once per

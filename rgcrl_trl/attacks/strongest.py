@@ -1,7 +1,7 @@
 """The strongest attack we have: per state, the largest ``f`` (Eq. 4) over a pool of attacks.
 
 Robustness is claimed against the strongest attack available, not only the one a method
-trains with (SA-DDPG reports the minimum reward over its attack zoo; GUIDE Sec. 5). Every
+trains with (SA-DDPG, Zhang et al. 2020, reports the minimum reward over its attack zoo). Every
 member searches the same perturbation set (Eq. 5), so the per-state best is feasible too.
 The default pool, all at the given budget:
 

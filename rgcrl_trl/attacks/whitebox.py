@@ -9,16 +9,15 @@ every sample of a batch. Three step rules, all ending feasible:
   oracle with a full step, :meth:`PerturbationSet.vertex_oracle`) and the best iterate is
   returned. For a locally linear policy ``f`` is convex and every step is an ascent.
   ``restarts`` independent random starts per state run as one batch and the best is kept:
-  the recipes' ``J = 1`` step from 2 starts reaches 0.91-0.94 of the exact vertex optimum on
-  trained TD3-HER Reach policies and on cloned controllers, at about a quarter of the cost
-  of ten Lagrangian steps, which reach 0.5-0.8 (``docs/attacks.md``,
-  ``benchmarks/attack_frontier.py``).
+  the recipes' ``J = 1`` step from 2 starts is both stronger and cheaper than ten Lagrangian
+  steps (strength against the exact vertex optimum, and cost, measured in
+  ``docs/attacks.md``, "Strength against cost"; ``benchmarks/attack_frontier.py``).
 * ``"jacobian"``: no iteration. The policy's Jacobian w.r.t. ``Delta`` at ``Delta_bar`` (one
   forward, one batched backward) gives every vertex's first-order action change, and the
   vertex of largest linearised ``f`` is picked in closed form
   (:meth:`WhiteBoxAttack._search_jacobian`); ``candidates > 1`` checks the best few with
   ``f``. Exact for a linear policy; on trained Push policies the linear ranking is wrong on
-  some states (``docs/attacks.md``, frontier of 2026-12-16).
+  some states (``docs/attacks.md``, "The frontier on the released policies").
 * ``"normalized"`` and ``"paper"``: the paper's Lagrangian method, with one dual variable
   per constraint (``alpha^m`` for the multiplicative ball, ``alpha^a`` for the additive
   one), by ``J`` simultaneous steps
@@ -29,7 +28,7 @@ every sample of a batch. Three step rules, all ending feasible:
   then an exact projection onto the budget. ``"paper"`` is Eq. 6-9 literally (``eta``,
   ``xi`` in raw units); ``"normalized"`` keeps Eq. 8's direction with a per-ball rate.
 
-Choices the paper leaves open (GUIDE Sec. 3; defaults in brackets):
+Choices the paper leaves open (``docs/reproduction.md``; defaults in brackets):
 
 * Sign of the Lagrangian. Eq. 6 as printed, ``L = f + alpha (||Delta - Delta_bar||_1 - delta)``,
   makes ``min_{alpha >= 0}`` of Eq. 7 unbounded below at every feasible ``Delta`` and rewards

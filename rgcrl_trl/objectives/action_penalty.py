@@ -5,7 +5,7 @@ loss ``action_l2 * mean((pi(s||g) / a_max)^2)`` with ``action_l2 = 1``. It keeps
 head off its bounds. Neither the paper (Table I, Eq. 24-25) nor TorchRL's ``TD3Loss`` /
 ``DDPGLoss`` has it, so every method of the project trains without it by default
 (``optim.action_l2: 0.0``). Without it a deterministic actor can collapse onto the bounds and
-stay there (TD3-HER Push s1 and PickAndPlace s0, ``docs/RESULTS.md``, "Actor saturation").
+stay there (measured in ``docs/results.md``, "Actor saturation").
 
 The per-sample term is :func:`action_l2_penalty` (one place); :class:`GoalConditionedTD3Loss`
 and :class:`~rgcrl_trl.objectives.rgcac.RGCACLoss` add it in their ``actor_loss`` when their

@@ -22,9 +22,9 @@ whole HER batch; ``"desired"`` over the transitions that kept their episode's ow
 (the HER buffer's ``relabelled`` flag is False), in the ``-lambda f`` term and in the dual
 step alike, and the loss-side attack runs on those rows only. Reason: on Push most
 relabelled goals are already achieved where they are paired, f is small there, and a bound
-on the batch mean does not carry over to the test's goals (``docs/RESULTS.md``,
-``sota-check/goal_shift.py``). Experimental: on Push (seed 0, 200 epochs) it lowered f but
-also clean success, 0.39 against the default's 0.70 (``docs/RESULTS.md``).
+on the batch mean does not carry over to the test's goals (``sota-check/goal_shift.py``;
+``docs/results.md``). Experimental: on Push it lowered f but also clean success
+(``docs/results.md``, "``robust_goals=desired`` costs Push success").
 
 The perturbed observation ``s~`` is read from the batch (key ``perturbed_observation``,
 written by a loss-side attack from :mod:`rgcrl_trl.attacks` on the HER-relabelled batch, so

@@ -8,8 +8,8 @@ same result. Only ``step`` differs.
 
 Why not ``SoftUpdate.step`` itself: on every call it walks the loss's TensorDicts (the
 target names, a ``requires_grad`` scan, a ``.data`` TensorDict and a TensorDict ``lerp_``
-per network). On the recipes' 3-layer actor and twin critic that Python work is about
-4x the arithmetic (docs/BENCHMARKS.md, session 9). Here the pairs are found once, by
+per network). On the recipes' 3-layer actor and twin critic that Python work costs several
+times the arithmetic (measured in docs/benchmarks.md, "Levers"). Here the pairs are found once, by
 name, from the loss's public ``named_buffers`` / ``named_parameters`` (TorchRL stores
 the target of ``<net>_params.<leaf>`` as the buffer ``target_<net>_params.<leaf>``), and
 each step is one in-place ``lerp_`` per tensor.
