@@ -53,6 +53,7 @@ attack:                    # the mixed attack (Eq. 3): every method is evaluated
   blackbox_iterations: 10  # I of Algorithm 1 (paper: not given)
   blackbox_candidates: 16  # UCB candidates per iteration, random vertices of the budget (paper: not given; docs/attacks.md)
   ucb_beta: 2.0            # UCB exploration weight (paper: not given)
+  blackbox_surrogate: closed_form  # black-box GP + UCB: "closed_form" (fast) | "botorch" (SingleTaskGP + UpperConfidenceBound, same picks, slower; docs/attacks.md)
 logger:
   backend: wandb           # "wandb" | "csv" | "none"
   mode: offline            # "offline" (runs land in <out_dir>/<exp>/wandb, sync later) | "online"

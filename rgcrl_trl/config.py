@@ -179,6 +179,10 @@ def validate_attack(section: DictConfig, name: str = "attack") -> DictConfig:
         v = section.blackbox_candidates
         _check(isinstance(v, int) and not isinstance(v, bool) and v >= 1,
                f"{name}.blackbox_candidates", v, "must be an int >= 1")
+    if "blackbox_surrogate" in section:
+        from rgcrl_trl.attacks.blackbox import SURROGATES
+        _check(section.blackbox_surrogate in SURROGATES, f"{name}.blackbox_surrogate",
+               section.blackbox_surrogate, f"must be one of {list(SURROGATES)}")
     for field in ("eta", "xi", "ucb_beta", "step_size"):
         v = section[field]
         _check(v > 0, f"{name}.{field}", v, "must be > 0")

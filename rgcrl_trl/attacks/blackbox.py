@@ -30,18 +30,21 @@ Choices (the paper gives none of them; defaults in brackets):
   ``Delta_bar`` divided by the budget of its block (each ball becomes the unit L1 ball),
   outputs are standardised per state; lengthscale = ``lengthscale`` [1.0] x the median
   pairwise distance of draws from the candidate distribution, outputscale 1, noise variance
-  1e-3. Two surrogates plug into the same loop (:meth:`BlackBoxAttack.make_surrogate`):
-  :class:`_MaternGP` (default), the kernel in closed form, and :class:`_FittedGP`
-  (``fit_steps > 0``), a batch-mode gpytorch ``ExactGP`` whose hyper-parameters start at
-  the fixed ones and take ``fit_steps`` Adam steps on the summed marginal likelihood at
-  every update. Fitting is off by default [0]: with ``<= I`` points per GP it is poorly
-  determined and it dominates the cost. Both evaluate the UCB from the marginal variance
-  (tested equal to gpytorch's own q=1 posterior); gpytorch's ``model(x)`` builds the joint
-  ``C x C`` test covariance. botorch's ``SingleTaskGP`` + ``UpperConfidenceBound`` plugged
-  into the same loop make the same picks but make the attack several times slower
-  (``benchmarks/bench_blackbox_botorch.py``, ``docs/attacks.md``), so botorch is not used.
+  1e-3. Three surrogates plug into the same loop (:meth:`BlackBoxAttack.make_surrogate`):
+  :class:`_MaternGP` (default, ``surrogate="closed_form"``), the kernel in closed form;
+  :class:`_FittedGP` (``fit_steps > 0``), a batch-mode gpytorch ``ExactGP`` whose
+  hyper-parameters start at the fixed ones and take ``fit_steps`` Adam steps on the summed
+  marginal likelihood at every update; and
+  :class:`~rgcrl_trl.attacks.surrogate.BotorchSurrogate` (``surrogate="botorch"``), a botorch
+  ``SingleTaskGP`` of the same kernel and hyper-parameters with a botorch acquisition
+  function on it (``acquisition``; default ``UpperConfidenceBound(beta)``, which picks what
+  the default picks). Fitting is off by default [0]: with ``<= I`` points per GP it is
+  poorly determined and it dominates the cost. The first two evaluate the UCB from the
+  marginal variance (tested equal to gpytorch's own q=1 posterior); gpytorch's ``model(x)``
+  builds the joint ``C x C`` test covariance. The botorch path costs several times the
+  default (``benchmarks/bench_blackbox_botorch.py``, ``docs/attacks.md``).
 * Acquisition [``beta=2.0``]: ``UCB(Delta) = mu(Delta) + sqrt(beta) sigma(Delta)`` (botorch's
-  ``UpperConfidenceBound`` definition), maximised over a fresh candidate set per iteration
+  ``UpperConfidenceBound`` definition, so ``beta`` maps one to one), maximised over a fresh candidate set per iteration
   [``n_candidates=16``]. By default every candidate is a random **vertex** of the budget
   (``vertex_frac`` [1.0]; the whole budget of each ball on one coordinate), one set shared
   by all states: the optimum of a locally linear ``f`` is a vertex, and uniform points of a
@@ -54,7 +57,7 @@ Choices (the paper gives none of them; defaults in brackets):
   candidates are never rescaled; only the probe sent to the policy is mapped to the budget.
 
 What it does not do: no gradient-based optimisation of the acquisition (candidate search
-only), no batch (q > 1) acquisition, and no GP shared across states or calls. With ten
+only, for every surrogate), no batch (q > 1) acquisition, and no GP shared across states or calls. With ten
 queries it is not stronger than random search over the vertices (``docs/attacks.md``).
 """
 from __future__ import annotations
@@ -64,11 +67,15 @@ import math
 import torch
 
 from .base import DeltaAttack
-from .surrogate import (_BatchGP, _ExactGP, _FittedGP, _MaternGP,  # noqa: F401
-                        _matern52_posterior, _standardise)
+from .surrogate import (BotorchSurrogate, _BatchGP, _ExactGP, _FittedGP,  # noqa: F401
+                        _MaternGP, _matern52_posterior, _standardise)
 from .perturbation import project_l1_ball, sample_l1_ball, sample_l1_vertices
 
-__all__ = ["BlackBoxAttack"]
+__all__ = ["BlackBoxAttack", "SURROGATES"]
+
+#: ``surrogate=`` values: the closed-form GP (default) or botorch's ``SingleTaskGP`` with a
+#: botorch acquisition function (:class:`~rgcrl_trl.attacks.surrogate.BotorchSurrogate`).
+SURROGATES = ("closed_form", "botorch")
 
 
 def _median_distance(ball_dims: tuple[int, ...], vertex_frac: float,
@@ -145,7 +152,13 @@ class BlackBoxAttack(DeltaAttack):
         lengthscale: kernel lengthscale in units of the median pairwise distance (1.0).
         noise: GP noise variance on the standardised outputs (1e-3).
         fit_steps: Adam steps of marginal-likelihood fitting per update (0: none, the
-            closed-form surrogate; see :meth:`make_surrogate`).
+            closed-form surrogate; see :meth:`make_surrogate`); ``surrogate="closed_form"`` only.
+        surrogate: ``"closed_form"`` (default) or ``"botorch"`` (:data:`SURROGATES`).
+        acquisition: ``surrogate="botorch"`` only: ``acquisition(model, y)`` returns the
+            botorch ``AcquisitionFunction`` maximised at line 2, given the ``SingleTaskGP``
+            batched over the states and its ``(N, n)`` standardised outputs; default
+            ``UpperConfidenceBound(model, beta=beta)``. Example:
+            ``lambda model, y: qExpectedImprovement(model, best_f=y.max(-1).values)``.
 
     After a call ``last_f`` holds the best ``f`` found per state, and ``last_history`` the
     ``(N, I)`` matrix of all probed values.
@@ -155,8 +168,21 @@ class BlackBoxAttack(DeltaAttack):
                  iterations: int = 10, n_init: int = 2, beta: float = 2.0,
                  n_candidates: int = 16, vertex_frac: float = 1.0, local_frac: float = 0.0,
                  local_radius: float = 0.25,
-                 lengthscale: float = 1.0, noise: float = 1e-3, fit_steps: int = 0, **kwargs):
+                 lengthscale: float = 1.0, noise: float = 1e-3, fit_steps: int = 0,
+                 surrogate: str = "closed_form", acquisition=None, **kwargs):
         super().__init__(policy, delta_m, delta_a, **kwargs)
+        if surrogate not in SURROGATES:
+            raise ValueError(f"unknown black-box surrogate {surrogate!r}; valid surrogates are "
+                             f"{list(SURROGATES)}")
+        if surrogate != "botorch" and acquisition is not None:
+            raise ValueError(f"acquisition={acquisition!r} needs surrogate='botorch', got "
+                             f"surrogate={surrogate!r}")
+        if acquisition is not None and not callable(acquisition):
+            raise ValueError(f"acquisition must be a callable (model, y) -> botorch "
+                             f"AcquisitionFunction, got {acquisition!r}")
+        if surrogate == "botorch" and fit_steps:
+            raise ValueError(f"fit_steps={fit_steps!r} applies to surrogate='closed_form' "
+                             f"only; the botorch surrogate keeps its hyper-parameters fixed")
         if not (isinstance(n_init, int) and n_init >= 1):
             raise ValueError(f"n_init must be an int >= 1, got {n_init!r}")
         if not (isinstance(iterations, int) and iterations >= n_init):
@@ -181,6 +207,7 @@ class BlackBoxAttack(DeltaAttack):
         self.vertex_frac = float(vertex_frac)
         self.local_radius, self.lengthscale = float(local_radius), float(lengthscale)
         self.noise, self.fit_steps = float(noise), int(fit_steps)
+        self.surrogate, self.acquisition = surrogate, acquisition
         self._median_cache: dict[tuple, float] = {}
         self.last_f: torch.Tensor | None = None
         self.last_history: torch.Tensor | None = None
@@ -208,8 +235,8 @@ class BlackBoxAttack(DeltaAttack):
                     z = self._initial(n, ball_dims, dev)
                 else:
                     parts = self._propose(X, Y.argmax(-1), rows)
-                    ucb = torch.cat([self._ucb(gp, part) for part in parts], -1)  # line 2
-                    z = [_pick(parts, k, ucb.argmax(-1), rows) for k in range(len(balls))]
+                    acq = torch.cat([self._acquire(gp, part) for part in parts], -1)  # line 2
+                    z = [_pick(parts, k, acq.argmax(-1), rows) for k in range(len(balls))]
                 f, delta = f_of(z)                                          # line 3
                 probes.append(z)                                            # line 4
                 values.append(f)
@@ -224,6 +251,13 @@ class BlackBoxAttack(DeltaAttack):
         self.last_f = Y[rows, best_i]
         return torch.stack(deltas, 1)[rows, best_i]
 
+    def _acquire(self, gp, part) -> torch.Tensor:
+        """Alg. 1, line 2: the acquisition at the candidates ``part``, ``(N, c)``: the
+        surrogate's own ``acquire`` where it has one (the botorch surrogate), else the UCB
+        line :meth:`_ucb` on its posterior."""
+        acquire = getattr(gp, "acquire", None)
+        return acquire(part) if acquire is not None else self._ucb(gp, part)
+
     def _ucb(self, gp: _ExactGP, part) -> torch.Tensor:
         """Alg. 1, line 2: ``UCB = mu + sqrt(beta) sigma`` at the candidates ``part``,
         ``(N, c)``; a candidate already probed (posterior variance ~ the noise) would spend a
@@ -232,15 +266,18 @@ class BlackBoxAttack(DeltaAttack):
         u = mu + math.sqrt(self.beta) * var.clamp_min(0).sqrt()
         return torch.where(var > 2 * gp.noise, u, torch.full_like(u, -1e9))
 
-    def make_surrogate(self, n: int, lengthscale: float, device) -> _ExactGP:
+    def make_surrogate(self, n: int, lengthscale: float, device):
         """The GP of Algorithm 1 for ``n`` states, initial lengthscale ``lengthscale`` (in the
-        unit-ball coordinates): :class:`_MaternGP`, or :class:`_FittedGP` if ``fit_steps``.
+        unit-ball coordinates): :class:`_MaternGP`, :class:`_FittedGP` if ``fit_steps``, or
+        :class:`~rgcrl_trl.attacks.surrogate.BotorchSurrogate` if ``surrogate="botorch"``.
 
         The one place a surrogate is chosen. Another one plugs in by overriding this method
-        with an object offering ``condition(x, y)``, ``posterior(xc) -> (mean, var)`` and
-        ``noise`` (:class:`_ExactGP`; ``benchmarks/bench_blackbox_botorch.py`` plugs botorch's
-        ``SingleTaskGP`` this way).
+        with an object offering ``condition(x, y)`` and either ``acquire(xc) -> (N, C)``
+        (its own acquisition) or ``posterior(xc) -> (mean, var)`` and ``noise`` (read by the
+        UCB line, :class:`_ExactGP`).
         """
+        if self.surrogate == "botorch":
+            return BotorchSurrogate(n, lengthscale, self.noise, self.acquisition, self.beta)
         if self.fit_steps:
             return _FittedGP(n, lengthscale, self.noise, self.fit_steps, device)
         return _MaternGP(lengthscale, 1.0, self.noise)

@@ -22,8 +22,9 @@ MIXED_KEYS = ("delta_m", "delta_a", "omega", "whitebox_steps", "eta", "xi", "ste
               "step_size", "blackbox_iterations", "ucb_beta")
 #: fields added after sections were first saved, and the value the code used before each
 #: existed (the black-box's class default was 256 candidates; one white-box start; no
-#: linearised vertex checked)
-SAVED_DEFAULTS = {"whitebox_restarts": 1, "whitebox_candidates": 1, "blackbox_candidates": 256}
+#: linearised vertex checked; the closed-form GP surrogate)
+SAVED_DEFAULTS = {"whitebox_restarts": 1, "whitebox_candidates": 1, "blackbox_candidates": 256,
+                  "blackbox_surrogate": "closed_form"}
 
 
 def complete_section(cfg_attack: Mapping) -> dict:
@@ -49,7 +50,8 @@ def make_mixed_attack(cfg_attack: Mapping, policy, *, seed: int | None = None, o
                   "restarts": cfg_attack["whitebox_restarts"],
                   "candidates": cfg_attack["whitebox_candidates"]},
         blackbox={"iterations": cfg_attack["blackbox_iterations"], "beta": cfg_attack["ucb_beta"],
-                  "n_candidates": cfg_attack["blackbox_candidates"]},
+                  "n_candidates": cfg_attack["blackbox_candidates"],
+                  "surrogate": cfg_attack["blackbox_surrogate"]},
         **kwargs)
 
 
@@ -107,7 +109,8 @@ def attack_from_config(name: str, policy, attack_cfg, *, scale: float = 1.0,
     if name == "blackbox" and "blackbox_iterations" in cfg:
         return make_attack("blackbox", policy, seed=seed, iterations=cfg["blackbox_iterations"],
                            beta=cfg["ucb_beta"],
-                           n_candidates=cfg["blackbox_candidates"], **budget, **out)
+                           n_candidates=cfg["blackbox_candidates"],
+                           surrogate=cfg["blackbox_surrogate"], **budget, **out)
     return make_attack(name, policy, seed=seed, **budget, **out)
 
 

@@ -4,16 +4,20 @@ exact GPs, one per attacked state, and the posterior mean and variance its UCB r
 :class:`_MaternGP` (closed form, fixed hyper-parameters) is the default; :class:`_FittedGP`
 is a gpytorch model whose hyper-parameters take a few marginal-likelihood steps
 (``BlackBoxAttack(fit_steps > 0)``). Both share :class:`_ExactGP`'s posterior equations.
-Why not botorch's ``SingleTaskGP`` + ``UpperConfidenceBound``: docs/attacks.md.
+:class:`BotorchSurrogate` (``BlackBoxAttack(surrogate="botorch")``) is a botorch
+``SingleTaskGP`` of the same kernel and hyper-parameters with a botorch acquisition function
+on it (``UpperConfidenceBound`` by default, or any analytic or Monte-Carlo one).
 """
 from __future__ import annotations
 
 import math
+import warnings
+from typing import Callable
 
 import gpytorch
 import torch
 
-__all__ = []   # building blocks of rgcrl_trl.attacks.blackbox
+__all__ = ["BotorchSurrogate"]   # the rest: building blocks of rgcrl_trl.attacks.blackbox
 
 
 class _BatchGP(gpytorch.models.ExactGP):
@@ -163,6 +167,84 @@ class _FittedGP(_ExactGP):
 
     def _k_prior(self, xc):
         return self.model.covar_module(xc, diag=True)
+
+
+class BotorchSurrogate:
+    """Algorithm 1's surrogate and acquisition as botorch objects, for ``n`` states.
+
+    At every :meth:`condition` (Alg. 1, line 5) it builds :meth:`make_model`, a
+    ``SingleTaskGP`` batched over the states with the default surrogate's kernel and fixed
+    hyper-parameters (zero mean, ``ScaleKernel(MaternKernel(nu=2.5))``, outputscale 1, the
+    given lengthscale and noise variance, no outcome transform, no fitting), and on it
+    ``acquisition(model, y)``, a botorch ``AcquisitionFunction``; ``y`` is the ``(N, n)``
+    matrix of standardised values the model was conditioned on (e.g. ``best_f=y.max(-1).values``
+    for an expected improvement). Default: ``UpperConfidenceBound(model, beta)``, which is
+    ``mu + sqrt(beta) sigma`` as the default surrogate's UCB line, so ``beta`` is the same
+    number in both (``BlackBoxAttack.beta``, the config's ``ucb_beta``).
+
+    :meth:`acquire` (Alg. 1, line 2) evaluates the acquisition at one q = 1 point per state
+    and candidate; a candidate equal to one of the state's probes gets -1e9 (it would spend a
+    query on a known value). :meth:`posterior` gives the model's marginal posterior, as the
+    other surrogates do.
+
+    What it does not do: it does not fit hyper-parameters, and it evaluates the acquisition
+    on the attack's candidate sets only (no ``optimize_acqf``).
+    """
+
+    def __init__(self, n: int, lengthscale: float, noise: float,
+                 acquisition: Callable | None = None, beta: float = 2.0):
+        self.batch, self.lengthscale, self.noise = torch.Size([n]), float(lengthscale), float(noise)
+        self.beta = float(beta)
+        self.acquisition = acquisition if acquisition is not None else self._ucb
+
+    def _ucb(self, model, y):
+        from botorch.acquisition import UpperConfidenceBound
+        return UpperConfidenceBound(model, beta=self.beta)
+
+    def make_model(self, x: torch.Tensor, y: torch.Tensor):
+        """The ``SingleTaskGP`` on inputs ``x`` ``(N, n, D)`` and outputs ``y`` ``(N, n)``."""
+        from botorch import settings
+        from botorch.models import SingleTaskGP
+
+        batch = self.batch
+        covar = gpytorch.kernels.ScaleKernel(
+            gpytorch.kernels.MaternKernel(nu=2.5, batch_shape=batch), batch_shape=batch)
+        likelihood = gpytorch.likelihoods.GaussianLikelihood(batch_shape=batch)
+        with settings.validate_input_scaling(False), warnings.catch_warnings():
+            warnings.simplefilter("ignore")        # float32 inputs on [-1, 1]: intended
+            model = SingleTaskGP(x, y.unsqueeze(-1), likelihood=likelihood,
+                                 covar_module=covar,
+                                 mean_module=gpytorch.means.ZeroMean(batch_shape=batch),
+                                 outcome_transform=None)
+        covar.base_kernel.lengthscale = self.lengthscale
+        covar.outputscale = 1.0
+        likelihood.noise = self.noise
+        return model.to(x).eval()
+
+    def condition(self, x, y: torch.Tensor) -> None:
+        self._x = torch.cat(x, -1)                                                # (N, n, D)
+        self.model = self.make_model(self._x, y)
+        self.acqf = self.acquisition(self.model, y)
+
+    def _q1(self, xc) -> torch.Tensor:
+        """Candidate blocks ``(C, d_k)`` or ``(N, C, d_k)`` -> ``(C, N, 1, D)``: one q = 1
+        point per candidate (the t-batch) and state (the model's batch)."""
+        n = self.batch[0]
+        xc = torch.cat([b.expand(n, *b.shape) if b.dim() == 2 else b for b in xc], -1)
+        return xc.transpose(0, 1).unsqueeze(-2)
+
+    def acquire(self, xc) -> torch.Tensor:
+        x = self._q1(xc)                                                          # (C, N, 1, D)
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            value = self.acqf(x).T                                                # (N, C)
+        probed = (x.squeeze(-2).unsqueeze(-2) == self._x).all(-1).any(-1).T     # (N, C)
+        return value.masked_fill(probed, -1e9)
+
+    def posterior(self, xc) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.no_grad():
+            post = self.model.posterior(self._q1(xc))
+        return post.mean[..., 0, 0].T, post.variance[..., 0, 0].T                # (N, C)
 
 
 def _matern52_posterior(x: list[torch.Tensor], y: torch.Tensor, xc: list, lengthscale: float,
