@@ -21,6 +21,11 @@ attack of the zoo at several multiples of the budget), and the command line runs
 A run's ``state.pt`` (a run in progress or stopped, e.g. a long Push run) works in place of
 ``checkpoint.pt``: its current networks are evaluated.
 
+``--video out.mp4`` (or ``.gif``) renders test episodes instead, clean and under ``--attack``
+side by side (:mod:`rgcrl_trl.video`)::
+
+    python -m rgcrl_trl.evaluate models/Push/rgcrl_s0.pt --video push.gif --attack mixed
+
 The JSON holds the per-episode values, so that a sweep (:mod:`rgcrl_trl.sweep`) can pool
 mean +- std over seeds x episodes as Table II's stds read.
 
@@ -42,11 +47,12 @@ from rgcrl_trl.protocol import (CLEAN_NAMES, DEFAULT_SEED, attack_names,  # noqa
                                 attacked_at, evaluate_checkpoint, is_attack_name, parse_scales,
                                 summarize)
 from rgcrl_trl.rollouts import DIVERGENCE_KEY, evaluate_policy, evaluate_under_attack  # noqa: F401
+from rgcrl_trl.video import add_video_args, record_video
 
 
 def main(argv=None) -> dict:
     """``python -m rgcrl_trl.evaluate CHECKPOINT [--attack NAME] [--budget-scales 0,0.5,1,2]
-    [--episodes 100] [--budget-episodes N] [--seed S] [--json OUT]``."""
+    [--episodes 100] [--budget-episodes N] [--seed S] [--json OUT] [--video OUT.mp4]``."""
     parser = argparse.ArgumentParser(
         prog="python -m rgcrl_trl.evaluate",
         description="Table II's test protocol (Fig. 4) for a recipe checkpoint: clean success, "
@@ -71,6 +77,10 @@ def main(argv=None) -> dict:
                         help="pgd only: L-inf bound in normaliser std units at scale 1")
     parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads")
     parser.add_argument("--json", default=None, help="also write the full result to this file")
+    parser.add_argument("--video", default=None,
+                        help="render test episodes to this .gif or .mp4 instead of the protocol: "
+                             "clean and under --attack, side by side (rgcrl_trl.video)")
+    add_video_args(parser)
     args = parser.parse_args(argv)
 
     if not is_attack_name(args.attack):
@@ -100,6 +110,15 @@ def main(argv=None) -> dict:
         attack_cfg = OmegaConf.to_container(section, resolve=True)
 
     torch.set_num_threads(args.threads)
+    if args.video is not None:
+        try:
+            out = record_video(args.checkpoint, args.video, attack=args.attack,
+                               attack_cfg=attack_cfg, episodes=args.video_episodes,
+                               seed=args.seed, width=args.width, every=args.every)
+        except (FileNotFoundError, ValueError, ImportError) as err:
+            parser.exit(2, f"{parser.prog}: error: {err}\n")
+        print(json.dumps(out), flush=True)
+        return out
     try:
         result = evaluate_checkpoint(
             args.checkpoint, attack=args.attack, budget_scales=scales, episodes=args.episodes,
