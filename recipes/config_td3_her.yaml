@@ -61,6 +61,8 @@ logger:
   exp_name: null           # default: <method>_<task>_s<seed>
   out_dir: runs            # checkpoint.pt and summary.json go to <out_dir>/<exp_name>/
   progress_bar: true
+  video: false             # final evaluation: render one test episode, clean and under the mixed attack, to
+                           # <out_dir>/<exp_name>/final_video.gif and log it to wandb (rgcrl_trl.video)
 checkpoint:
   every_epochs: 1          # write <out_dir>/<exp_name>/state.pt (everything needed to resume) every this many epochs
   keep_state: false        # keep state.pt (replay buffer included) after the run completes

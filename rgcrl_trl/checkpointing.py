@@ -47,8 +47,9 @@ REPLAY_DROPPED = "replay_dropped"
 #: (``logger.out_dir``: the run is found by its directory, so a run directory moved, or
 #: restored on another machine under another path, resumes from where it is now)
 RESUMABLE_OVERRIDES = ("resume", "threads", "logger.progress_bar", "logger.out_dir",
-                       "collector.epochs", "eval.final_episodes", "checkpoint.every_epochs",
-                       "checkpoint.keep_state", "replay.refill_transitions")
+                       "logger.video", "collector.epochs", "eval.final_episodes",
+                       "checkpoint.every_epochs", "checkpoint.keep_state",
+                       "replay.refill_transitions")
 
 
 @contextlib.contextmanager
@@ -192,7 +193,8 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 #: fields added to the configs after runs were saved, with the value that reproduces what
 #: those runs did: a saved config without the field resumes when the current value is it
-ADDED_FIELDS = {"rgcac.train_attack": "mixed", "optim.action_l2": 0.0}
+ADDED_FIELDS = {"rgcac.train_attack": "mixed", "optim.action_l2": 0.0,
+                "attack.blackbox_surrogate": "closed_form"}
 
 
 def config_differences(saved: dict, current: dict) -> list[str]:

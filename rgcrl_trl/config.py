@@ -128,7 +128,8 @@ def validate(cfg: DictConfig) -> DictConfig:
     v = cfg.checkpoint.every_epochs
     _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, "checkpoint.every_epochs",
            v, pos_int)
-    for field in ("resume", "checkpoint.keep_state", "eval.attacked", "logger.progress_bar"):
+    for field in ("resume", "checkpoint.keep_state", "eval.attacked", "logger.progress_bar",
+                  "logger.video"):
         v = OmegaConf.select(cfg, field)
         _check(isinstance(v, bool), field, v, "must be true or false")
     _check(isinstance(cfg.threads, int) and cfg.threads > 0, "threads", cfg.threads, pos_int)

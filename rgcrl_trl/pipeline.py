@@ -195,6 +195,10 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
         out = evaluate_policy(eval_env, actor, cfg.eval.final_episodes, T)
         for prefix, fn in (extra_eval or {}).items():
             out.update({f"{prefix}/{k}": v for k, v in fn(actor, cfg.eval.final_episodes).items()})
+        if cfg.logger.get("video", False):    # one clean + attacked episode, to the logger
+            from rgcrl_trl.video import final_video
+            video = final_video(cfg, actor, normalizer, run_dir, logger, seed=eval_seed(cfg))
+            print(f"[video] {video['video']} (wandb: {video['logged']})", flush=True)
         return out
 
     final = FinalArtifacts(

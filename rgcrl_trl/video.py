@@ -36,8 +36,9 @@ from rgcrl_trl.attacks import ObservationAttack
 from rgcrl_trl.envs import make_env, panda_task
 from rgcrl_trl.rollouts import DIVERGENCE_KEY
 
-__all__ = ["CAMERA", "FORMATS", "Panel", "check_video_path", "compose", "method_label",
-           "record_policies", "record_video", "render_episodes", "write_video"]
+__all__ = ["CAMERA", "FORMATS", "Panel", "check_video_path", "compose", "final_video",
+           "log_video_file", "method_label", "record_policies", "record_video",
+           "render_episodes", "write_video"]
 
 #: camera of every frame (panda-gym ``PyBullet.render`` arguments): the table, robot and goal
 CAMERA = {"target_position": (-0.15, 0.0, 0.12), "distance": 1.0, "yaw": 45.0, "pitch": -25.0}
@@ -144,10 +145,10 @@ def compose(panels: list[Panel], *, hold: int = 4, captions: bool = True) -> np.
                 img = frames[min(t, len(frames) - 1)]
                 if captions:
                     if t < len(frames) - 1:
-                        right = f"episode {e + 1}  step {p.steps[e][t]}"
+                        right = f"ep {e + 1}  step {p.steps[e][t]}"
                     else:
                         right = ("success" if p.successes[e] else "fail") + (
-                            f" f {p.robustness[e]:.3f}" if p.robustness[e] else "")
+                            f"  f {p.robustness[e]:.3f}" if p.robustness[e] else "")
                     img = _caption(img, p.label, right)
                 row.append(img)
             video.append(np.concatenate(row, 1))
@@ -243,14 +244,14 @@ def record_policies(policies, path, *, task: str, attack: str = "mixed", clean: 
     panels = []
     for label, actor, normalizer, attack_cfg in policies:
         if clean:
-            panels.append(render_episodes(task, actor, label=f"{label} clean", **kw))
+            panels.append(render_episodes(task, actor, label=f"{label}, clean", **kw))
         if attacked:
             if attack_cfg is None:
                 raise ValueError(f"{label}: no `attack` config section for the {attack} attack")
             adversary = attack_from_config(attack, actor, attack_cfg, seed=seed + 1,
                                            normalizer=normalizer)
             panels.append(render_episodes(task, actor, attack=adversary,
-                                          label=f"{label} {attack}", **kw))
+                                          label=f"{label}, {attack} attack", **kw))
     frames = compose(panels)
     write_video(frames, path, fps if fps is not None else REAL_TIME_FPS / every)
     return {"video": str(path), "task": task, "attack": attack, "seed": seed,
@@ -288,6 +289,35 @@ def record_video(checkpoints, path, *, attack: str = "mixed", attack_cfg=None,
     kwargs.setdefault("steps", max(steps))
     out = record_policies(policies, path, task=tasks.pop(), attack=attack, **kwargs)
     out["checkpoints"] = [str(c) for c in checkpoints]
+    return out
+
+
+def log_video_file(logger, path: str | Path, name: str = "final/video") -> bool:
+    """Log a written video file to ``logger``'s wandb run (``wandb.Video`` of the file, which
+    needs no encoder); returns whether it was logged (other loggers: not, the file stays)."""
+    from torchrl.record.loggers import WandbLogger
+
+    if not isinstance(logger, WandbLogger):
+        return False
+    import wandb
+
+    logger.experiment.log({name: wandb.Video(str(path))})
+    return True
+
+
+def final_video(cfg, actor, normalizer, run_dir: str | Path, logger=None, *, seed: int = 0,
+                name: str = "final_video.gif") -> dict:
+    """A recipe's final video (``logger.video=true``): one test episode of the trained
+    ``actor``, clean and under the mixed attack of the run's ``attack`` section, written to
+    ``run_dir / name`` and logged to the wandb run (:func:`log_video_file`)."""
+    from omegaconf import DictConfig, OmegaConf
+
+    cfg = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else cfg
+    attack = "mixed" if cfg.get("attack") else "none"
+    out = record_policies([(method_label(cfg), actor, normalizer, cfg.get("attack"))],
+                          Path(run_dir) / name, task=cfg["env"]["task"], attack=attack,
+                          steps=cfg["env"]["episode_steps"], seed=seed)
+    out["logged"] = log_video_file(logger, out["video"]) if logger is not None else False
     return out
 
 

@@ -64,7 +64,7 @@ def test_every_keeps_the_reset_every_nth_step_and_the_last(actor):
 def test_record_video_from_a_released_policy(tmp_path):
     out = record_video("models/Reach/rgcrl_s0.pt", tmp_path / "v.gif", attack="mixed",
                        steps=2, width=W, height=H, every=1)
-    assert [p["label"] for p in out["panels"]] == ["RGCRL clean", "RGCRL mixed"]
+    assert [p["label"] for p in out["panels"]] == ["RGCRL, clean", "RGCRL, mixed attack"]
     assert out["shape"] == [H + 14, 2 * W, 3] and out["frames"] == 3 + 4
     with Image.open(tmp_path / "v.gif") as gif:
         assert gif.size == (2 * W, H + 14)
@@ -103,3 +103,39 @@ def test_evaluate_cli_video_errors(capsys):
         with pytest.raises(SystemExit) as exit_:
             main(["models/Reach/rgcrl_s0.pt", *args])
         assert exit_.value.code == 2 and msg in capsys.readouterr().err
+
+
+def test_final_video_of_a_run_config(actor, tmp_path):
+    """``logger.video=true``'s video: one episode, clean and under the run's mixed attack."""
+    from omegaconf import OmegaConf
+
+    from rgcrl_trl.config import load_config
+    from rgcrl_trl.video import final_video
+    cfg = load_config("recipes/config_rgcrl.yaml", ["env.episode_steps=2"])
+    out = final_video(cfg, actor, None, tmp_path, seed=1)
+    assert out["logged"] is False and (tmp_path / "final_video.gif").is_file()
+    assert [p["label"] for p in out["panels"]] == ["RGCRL, clean", "RGCRL, mixed attack"]
+    assert OmegaConf.select(cfg, "logger.video") is False          # off by default
+
+
+def test_runs_saved_before_the_video_and_surrogate_fields_still_resume():
+    from rgcrl_trl.checkpointing import config_differences
+    saved = {"logger": {"backend": "wandb"}, "attack": {"ucb_beta": 2.0}}
+    now = {"logger": {"backend": "wandb", "video": True},
+           "attack": {"ucb_beta": 2.0, "blackbox_surrogate": "closed_form"}}
+    assert config_differences(saved, now) == []
+    now["attack"]["blackbox_surrogate"] = "botorch"                  # a different attack
+    assert config_differences(saved, now) == ["attack.blackbox_surrogate: None -> 'botorch'"]
+
+
+@pytest.mark.slow
+def test_recipe_logs_its_final_video_to_wandb(tmp_path):
+    from test_recipes import TINY, load_recipe
+    load_recipe("td3_her").main([*TINY, "env.episode_steps=6", f"logger.out_dir={tmp_path}",
+                                 "logger.backend=wandb", "logger.exp_name=run",
+                                 "logger.video=true"])
+    run = tmp_path / "run"
+    with Image.open(run / "final_video.gif") as gif:
+        assert gif.size == (2 * 240, 160 + 14)
+    logged = list((run / "wandb").glob("offline-run-*/files/media/videos/final/*.gif"))
+    assert len(logged) == 1, "the video is not in the offline wandb run"
