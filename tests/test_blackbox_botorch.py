@@ -7,7 +7,8 @@ import math
 import gpytorch
 import pytest
 import torch
-from botorch.acquisition import UpperConfidenceBound, qLogExpectedImprovement
+from botorch.acquisition import (LogExpectedImprovement, UpperConfidenceBound,
+                                 qLogExpectedImprovement)
 from botorch.models import SingleTaskGP
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
@@ -131,13 +132,15 @@ def test_botorch_attack_makes_the_default_picks_through_the_same_interface():
     assert "observation_perturbed" in written.keys()
 
 
-@pytest.mark.parametrize("acquisition", ["ucb", "qlogei"])
+@pytest.mark.parametrize("acquisition", ["ucb", "qlogei", "logei"])
 @pytest.mark.parametrize("lead", [(), (5,), (2, 3)])
 def test_botorch_attack_stays_in_the_budget(acquisition, lead):
     """``s~ = Delta^m s + Delta^a`` with ``||Delta^m - 1||_1 <= delta_m`` and
     ``||Delta^a||_1 <= delta_a`` (Eq. 5), for any leading shape and acquisition."""
-    acq = None if acquisition == "ucb" else (
-        lambda model, y: qLogExpectedImprovement(model, best_f=y.max(-1).values))
+    acq = {"ucb": None,                       # the shapes of best_f that docs/attacks.md gives
+           "qlogei": lambda model, y: qLogExpectedImprovement(model, best_f=y.max(-1).values),
+           "logei": lambda model, y: LogExpectedImprovement(
+               model, best_f=y.max(-1, keepdim=True).values)}[acquisition]
     dm, da = 0.3, 0.05
     attack = make_attack("blackbox", _policy(), seed=1, delta_m=dm, delta_a=da,
                          iterations=5, surrogate="botorch", acquisition=acq)
