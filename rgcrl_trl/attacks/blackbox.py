@@ -44,21 +44,23 @@ Choices (the paper gives none of them; defaults in brackets):
   builds the joint ``C x C`` test covariance. The botorch path costs several times the
   default (``benchmarks/bench_blackbox_botorch.py``, ``docs/attacks.md``).
 * Acquisition [``beta=2.0``]: ``UCB(Delta) = mu(Delta) + sqrt(beta) sigma(Delta)`` (botorch's
-  ``UpperConfidenceBound`` definition, so ``beta`` maps one to one), maximised over a fresh candidate set per iteration
-  [``n_candidates=16``]. By default every candidate is a random **vertex** of the budget
-  (``vertex_frac`` [1.0]; the whole budget of each ball on one coordinate), one set shared
-  by all states: the optimum of a locally linear ``f`` is a vertex, and uniform points of a
-  high-dimensional L1 ball are far from all of them. ``vertex_frac < 1`` adds uniform draws
-  inside the budget (shared), ``local_frac`` [0.0] per-state draws around the incumbent
-  (uniform in an L1 ball of ``local_radius`` [0.25] of the budget, projected back).
-  Candidates already probed (posterior variance below twice the noise) are skipped. Strength
+  ``UpperConfidenceBound`` definition, so ``beta`` maps one to one), maximised over a fresh
+  candidate set per iteration [``n_candidates=16``]. By default every candidate is a random
+  **vertex** of the budget (``vertex_frac`` [1.0]; the whole budget of each ball on one
+  coordinate), one set shared by all states: the optimum of a locally linear ``f`` is a
+  vertex, and uniform points of a high-dimensional L1 ball are far from all of them.
+  ``vertex_frac < 1`` adds uniform draws inside the budget (shared), ``local_frac`` [0.0]
+  per-state draws around the incumbent (uniform in an L1 ball of ``local_radius`` [0.25] of
+  the budget, projected back). Candidates already probed (posterior variance below twice
+  the noise; for the botorch surrogate, equal to a probe) are skipped. Strength
   and cost of these choices: ``docs/attacks.md`` (frontier).
 * Search space: everything is drawn in the unit-ball coordinates the GP reads, so
   candidates are never rescaled; only the probe sent to the policy is mapped to the budget.
 
 What it does not do: no gradient-based optimisation of the acquisition (candidate search
-only, for every surrogate), no batch (q > 1) acquisition, and no GP shared across states or calls. With ten
-queries it is not stronger than random search over the vertices (``docs/attacks.md``).
+only, for every surrogate), no batch (q > 1) acquisition, and no GP shared across states or
+calls. With ten queries it is not stronger than random search over the vertices
+(``docs/attacks.md``).
 """
 from __future__ import annotations
 
@@ -158,7 +160,7 @@ class BlackBoxAttack(DeltaAttack):
             botorch ``AcquisitionFunction`` maximised at line 2, given the ``SingleTaskGP``
             batched over the states and its ``(N, n)`` standardised outputs; default
             ``UpperConfidenceBound(model, beta=beta)``. Example:
-            ``lambda model, y: qExpectedImprovement(model, best_f=y.max(-1).values)``.
+            ``lambda model, y: qLogExpectedImprovement(model, best_f=y.max(-1).values)``.
 
     After a call ``last_f`` holds the best ``f`` found per state, and ``last_history`` the
     ``(N, I)`` matrix of all probed values.

@@ -177,8 +177,9 @@ class BotorchSurrogate:
     hyper-parameters (zero mean, ``ScaleKernel(MaternKernel(nu=2.5))``, outputscale 1, the
     given lengthscale and noise variance, no outcome transform, no fitting), and on it
     ``acquisition(model, y)``, a botorch ``AcquisitionFunction``; ``y`` is the ``(N, n)``
-    matrix of standardised values the model was conditioned on (e.g. ``best_f=y.max(-1).values``
-    for an expected improvement). Default: ``UpperConfidenceBound(model, beta)``, which is
+    matrix of standardised values the model was conditioned on (an expected improvement's
+    ``best_f``: ``y.max(-1).values`` for a Monte-Carlo one, ``y.max(-1, keepdim=True).values``
+    for an analytic one). Default: ``UpperConfidenceBound(model, beta)``, which is
     ``mu + sqrt(beta) sigma`` as the default surrogate's UCB line, so ``beta`` is the same
     number in both (``BlackBoxAttack.beta``, the config's ``ucb_beta``).
 
