@@ -57,6 +57,7 @@ attack:                    # the mixed attack (Eq. 3): every method is evaluated
   blackbox_iterations: 10  # I of Algorithm 1 (paper: not given)
   blackbox_candidates: 16  # UCB candidates per iteration, random vertices of the budget (paper: not given; docs/attacks.md)
   ucb_beta: 2.0            # UCB exploration weight (paper: not given)
+  blackbox_surrogate: closed_form  # black-box GP + UCB: "closed_form" (fast) | "botorch" (SingleTaskGP + UpperConfidenceBound, same picks, slower; docs/attacks.md)
 logger:
   backend: wandb           # "wandb" | "csv" | "none"
   mode: offline            # "offline" (runs land in <out_dir>/<exp>/wandb, sync later) | "online"
@@ -64,6 +65,8 @@ logger:
   exp_name: null           # default: <method>_<task>_s<seed>
   out_dir: runs            # checkpoint.pt and summary.json go to <out_dir>/<exp_name>/
   progress_bar: true
+  video: false             # final evaluation: render one test episode, clean and under the mixed attack, to
+                           # <out_dir>/<exp_name>/final_video.gif and log it to wandb (rgcrl_trl.video)
 checkpoint:
   every_epochs: 1          # write <out_dir>/<exp_name>/state.pt (everything needed to resume) every this many epochs
   keep_state: false        # keep state.pt (replay buffer included) after the run completes

@@ -172,7 +172,8 @@ def validate(cfg: DictConfig) -> DictConfig:
     v = cfg.checkpoint.every_epochs
     _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, "checkpoint.every_epochs",
            v, pos_int)
-    for field in ("resume", "checkpoint.keep_state", "eval.attacked", "logger.progress_bar"):
+    for field in ("resume", "checkpoint.keep_state", "eval.attacked", "logger.progress_bar",
+                  "logger.video"):
         v = OmegaConf.select(cfg, field)
         _check(isinstance(v, bool), field, v, "must be true or false")
     _check(isinstance(cfg.threads, int) and cfg.threads > 0, "threads", cfg.threads, pos_int)
@@ -223,6 +224,10 @@ def validate_attack(section: DictConfig, name: str = "attack") -> DictConfig:
         v = section.blackbox_candidates
         _check(isinstance(v, int) and not isinstance(v, bool) and v >= 1,
                f"{name}.blackbox_candidates", v, "must be an int >= 1")
+    if "blackbox_surrogate" in section:
+        from rgcrl_trl.attacks.blackbox import SURROGATES
+        _check(section.blackbox_surrogate in SURROGATES, f"{name}.blackbox_surrogate",
+               section.blackbox_surrogate, f"must be one of {list(SURROGATES)}")
     for field in ("eta", "xi", "ucb_beta", "step_size"):
         v = section[field]
         _check(v > 0, f"{name}.{field}", v, "must be > 0")
