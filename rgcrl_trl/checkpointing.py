@@ -81,6 +81,23 @@ def atomic_write_json(obj: Any, path: str | Path, indent: int = 2) -> None:
         fh.write(json.dumps(obj, indent=indent, default=float).encode())
 
 
+class DamagedFileError(ValueError):
+    """A saved file that cannot be read back as a file of ``torch.save`` (cut short, or
+    overwritten): its message names the file and what to do."""
+
+
+def _is_damaged(err: Exception) -> bool:
+    """Whether ``torch.load``'s error says the bytes are not a whole torch file (an empty or
+    cut-short file, a broken zip archive), rather than a refused, unsafe object."""
+    import pickle
+    import zipfile
+
+    if isinstance(err, pickle.UnpicklingError):   # weights_only refused an object: not damage
+        return False
+    return (isinstance(err, (EOFError, zipfile.BadZipFile))
+            or (isinstance(err, RuntimeError) and "PytorchStreamReader" in str(err)))
+
+
 def load_checkpoint(path: str | Path, kind: str | None = "checkpoint") -> dict:
     """Load a ``checkpoint.pt`` (or, ``kind="state"``, a ``state.pt``; ``kind="policy"``, a
     released policy of :mod:`rgcrl_trl.export`; ``kind=None``: any) with
@@ -92,9 +109,13 @@ def load_checkpoint(path: str | Path, kind: str | None = "checkpoint") -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # pickle.UnpicklingError and friends
+        reason = (str(err).strip().splitlines() or [type(err).__name__])[0].split(". ")[0]
+        if _is_damaged(err):
+            raise DamagedFileError(
+                f"{str(path)!r} is damaged (truncated?): delete it to start over, or restore "
+                f"it from a copy ({reason})") from None
         raise ValueError(
-            f"refusing to load {str(path)!r}: it is not a plain-weights {what} "
-            f"({str(err).strip().splitlines()[0]})"
+            f"refusing to load {str(path)!r}: it is not a plain-weights {what} ({reason})"
         ) from None
     kinds = ("checkpoint", "state", "policy") if kind is None else (kind,)
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT \

@@ -46,7 +46,10 @@ def setup_run(cfg, method: str):
             done = " (the run completed: its checkpoint.pt is there)" if final.is_file() else ""
             raise ConfigError(f"resume=true but there is no checkpoint to resume from: "
                               f"{str(state)!r} does not exist{done}")
-        wandb_id = saved_wandb_id(run_dir)
+        try:
+            wandb_id = saved_wandb_id(run_dir)
+        except ValueError as err:   # damaged, or not a state.pt: one line, not a traceback
+            raise ConfigError(str(err)) from None
     else:
         if state.is_file() or final.is_file():
             raise ConfigError(f"{str(run_dir)!r} already holds a run ({state.name if state.is_file() else final.name}); "
