@@ -58,7 +58,7 @@ def async_collection():
     class Overlapped(AsyncCollector):
         env = None   # a local stand-in for the checkpoint code (see the module docstring)
 
-    def make_collector(cfg, env, policy):
+    def make_collector(cfg, env, policy, normalizer=None):
         actor = policy[0]
         normalizer = actor.module.__dict__.get("normalizer")
         wrapped = PolicyWithNormalizer(policy, normalizer) if normalizer is not None else policy

@@ -10,6 +10,8 @@ collector:
   learning_steps: 50       # L, learning steps after each episode (paper: not given; 50 = one per env step)
   exploration_sigma: 0.2   # Gaussian action noise, in units of half the action range (HER code's 0.2)
   random_action_prob: 0.3  # probability of a uniform random action (HER code's random_eps)
+  overlap: false           # true: collect in a worker process while the learner learns, the policy synced between
+                           # episodes with a lag of one episode (rgcrl_trl/collection.py); exact resume kept
 replay:
   buffer_transitions: 1000000  # Table I: 1e6 transitions (= 20000 episodes of 50 steps)
   batch_size: 256          # Table I

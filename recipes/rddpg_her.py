@@ -71,7 +71,7 @@ def main(overrides=None):
     adversarial = AdversarialObservations(attack, cfg.rddpg.adv_prob, seed=cfg.env.seed)
 
     # 5. collector (one episode per batch), HER buffer of whole episodes
-    collector = make_collector(cfg, env, behaviour)
+    collector = make_collector(cfg, env, behaviour, normalizer)
     buffer = make_buffer(cfg, env)
 
     # 6. optimiser: one Adam, a learning rate per network; critic and actor every step

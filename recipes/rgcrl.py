@@ -51,7 +51,7 @@ def main(overrides=None):
                                 out_key=loss.tensor_keys.perturbed_observation)
 
     # 5. collector (one episode per batch), HER buffer of whole episodes
-    collector = make_collector(cfg, env, behaviour)
+    collector = make_collector(cfg, env, behaviour, normalizer)
     buffer = make_buffer(cfg, env)
 
     # 6. optimisers (critic, actor, dual variable) and Algorithm 2's learning step, in order:

@@ -69,7 +69,7 @@ def main(overrides=None):
     target_update = PolyakUpdate(loss, tau=cfg.optim.tau)   # SoftUpdate, less Python per step
 
     # 4. collector (one whole episode per batch, the sampling actor), HER buffer of episodes
-    collector = make_collector(cfg, env, actor)
+    collector = make_collector(cfg, env, actor, normalizer)
     buffer = make_buffer(cfg, env)
 
     # 5. optimiser: one Adam, a learning rate per network; every loss_* term each step

@@ -41,7 +41,7 @@ def main(overrides=None):
     target_update = PolyakUpdate(loss, tau=cfg.optim.tau)   # SoftUpdate, less Python per step
 
     # 4. collector (one whole episode per batch), replay buffer of episodes + HER
-    collector = make_collector(cfg, env, behaviour)
+    collector = make_collector(cfg, env, behaviour, normalizer)
     buffer = make_buffer(cfg, env)
 
     # 5. optimisers: one per network; TD3's delayed actor update

@@ -82,20 +82,8 @@ def atomic_write_json(obj: Any, path: str | Path, indent: int = 2) -> None:
 
 
 class DamagedFileError(ValueError):
-    """A saved file that cannot be read back as a file of ``torch.save`` (cut short, or
-    overwritten): its message names the file and what to do."""
-
-
-def _is_damaged(err: Exception) -> bool:
-    """Whether ``torch.load``'s error says the bytes are not a whole torch file (an empty or
-    cut-short file, a broken zip archive), rather than a refused, unsafe object."""
-    import pickle
-    import zipfile
-
-    if isinstance(err, pickle.UnpicklingError):   # weights_only refused an object: not damage
-        return False
-    return (isinstance(err, (EOFError, zipfile.BadZipFile))
-            or (isinstance(err, RuntimeError) and "PytorchStreamReader" in str(err)))
+    """A file that is not a whole ``torch.save`` file (empty, cut short, a broken zip archive,
+    as opposed to one holding an object ``weights_only`` refuses); the message says what to do."""
 
 
 def load_checkpoint(path: str | Path, kind: str | None = "checkpoint") -> dict:
@@ -110,7 +98,7 @@ def load_checkpoint(path: str | Path, kind: str | None = "checkpoint") -> dict:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # pickle.UnpicklingError and friends
         reason = (str(err).strip().splitlines() or [type(err).__name__])[0].split(". ")[0]
-        if _is_damaged(err):
+        if isinstance(err, EOFError) or "PytorchStreamReader" in str(err):
             raise DamagedFileError(
                 f"{str(path)!r} is damaged (truncated?): delete it to start over, or restore "
                 f"it from a copy ({reason})") from None
@@ -213,7 +201,8 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 #: fields added to the configs after runs were saved, with the value that reproduces what
 #: those runs did: a saved config without the field resumes when the current value is it
-ADDED_FIELDS = {"rgcac.train_attack": "mixed", "optim.action_l2": 0.0}
+ADDED_FIELDS = {"rgcac.train_attack": "mixed", "optim.action_l2": 0.0,
+                "collector.overlap": False}
 
 
 def config_differences(saved: dict, current: dict) -> list[str]:

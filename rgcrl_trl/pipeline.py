@@ -6,14 +6,17 @@ trainer, standard hooks) is built here from the shared config sections.
 """
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import torch
 from torchrl.collectors import Collector
+from torchrl.envs import GymWrapper
 from torchrl.trainers import TargetNetUpdaterHook, Trainer
 
 from rgcrl_trl.checkpointing import (CHECKPOINT_FILE, STATE_FILE, STOPPED, RunState,
                                     lock_run_dir, release_run_locks, saved_wandb_id)
+from rgcrl_trl.collection import OverlappedCollector
 from rgcrl_trl.config import ConfigError
 from rgcrl_trl.envs import goal_reward_fn, make_env
 from rgcrl_trl.attacks.config import make_mixed_attack  # noqa: F401 (recipes' import)
@@ -27,6 +30,8 @@ from rgcrl_trl.trainer_access import (optim_count, registered_modules, run_shutd
                                       stop_requested)
 
 EVAL_SEED_OFFSET = 10_000
+#: the overlapped collector's worker seeds its torch RNG (exploration noise) with env.seed + this
+COLLECTOR_SEED_OFFSET = 20_000
 
 
 def setup_run(cfg, method: str):
@@ -89,10 +94,27 @@ def total_frames(cfg) -> int:
     return cfg.collector.epochs * cfg.collector.episodes_per_epoch * cfg.env.episode_steps
 
 
-def make_collector(cfg, env, policy) -> Collector:
-    """One whole episode per batch (``frames_per_batch = T``), so a batch is one buffer element."""
-    return Collector(env, policy, frames_per_batch=cfg.env.episode_steps,
-                     total_frames=total_frames(cfg), auto_register_policy_transforms=False)
+def make_collector(cfg, env, policy, normalizer=None):
+    """One whole episode per batch (``frames_per_batch = T``), so a batch is one buffer element.
+
+    ``collector.overlap=false`` (default): torchrl's ``Collector`` on ``env``, in this process.
+    ``collector.overlap=true``: an :class:`~rgcrl_trl.collection.OverlappedCollector`, whose
+    worker process builds its own copy of the train env (the task, ``env.seed``) and runs a
+    copy of ``policy`` and of its shared ``normalizer``, synced between episodes with a lag of
+    one episode (the rule is in :mod:`rgcrl_trl.collection`)."""
+    T = cfg.env.episode_steps
+    if not cfg.collector.overlap:
+        return Collector(env, policy, frames_per_batch=T, total_frames=total_frames(cfg),
+                         auto_register_policy_transforms=False)
+    if not isinstance(env, GymWrapper):
+        raise ConfigError(f"collector.overlap=true: the worker builds the train env with "
+                          f"make_env, but this recipe collects on a {type(env).__name__}; "
+                          f"use collector.overlap=false")
+    return OverlappedCollector(
+        functools.partial(make_env, cfg.env.task, seed=cfg.env.seed, max_episode_steps=T),
+        policy, frames_per_batch=T, total_frames=total_frames(cfg),
+        seed=int(cfg.env.seed) + COLLECTOR_SEED_OFFSET,
+        sync={} if normalizer is None else {"normalizer": normalizer})
 
 
 def make_buffer(cfg, env, reward_fn=None, *, recompute_rewards: bool = True):
@@ -185,9 +207,12 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
                                  train_metrics=lambda: dict(train_log.last),
                                  seed=eval_seed(cfg))
     evaluation.register(trainer)
+    envs = {"eval": eval_env}
+    if not isinstance(trainer.collector, OverlappedCollector):   # (its worker's env is saved
+        envs = {"train": trainer.collector.env, **envs}          # in the collector's state)
     run_state = RunState(run_dir, cfg_to_dict(cfg),
                          every_episodes=cfg.checkpoint.every_epochs * cfg.collector.episodes_per_epoch,
-                         envs={"train": trainer.collector.env, "eval": eval_env},
+                         envs=envs,
                          generators=generators, logger=logger)
     run_state.register(trainer)  # after the evaluation: a saved epoch includes its evaluation
     ReplayRefill(buffer, cfg.replay.refill_transitions, episode_steps=T,
@@ -243,6 +268,8 @@ def train(trainer) -> bool:
             trainer.train()
         return not stop_requested(trainer)
     finally:
+        if isinstance(trainer.collector, OverlappedCollector):
+            trainer.collector.shutdown()   # (a resumed, finished run never started it)
         release_run_locks()
 
 
