@@ -36,6 +36,7 @@ import argparse
 import functools
 import importlib.util
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -282,6 +283,100 @@ def compile_lever(env, repeats: int) -> dict:
     return {"compile_s": compile_s, "eager_ms": eager, "compiled_ms": comp}
 
 
+# --------------------------------------------------------------------------- learner cost
+LEARNER_BATCHES = (256, 512, 1024, 2048)
+SAMPLES_PER_ENV_STEP = BATCH * 50 / T   # the paper settings: batch 256, L = 50 per 50 steps
+
+
+def build_learning_step(task: str, method: str, batch: int, fill: int = 10**4):
+    """``step()``: one learning step as the recipes run it: a HER sample of ``batch`` from a
+    buffer of ``fill`` random transitions, the loss-side mixed attack (RGCRL, on actor
+    steps), the stepper (critic, actor every second step, dual) and the target update.
+    Built from the recipe's own config and factories (``config_<method>.yaml``)."""
+    from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
+
+    from bench_her import random_episodes
+    from rgcrl_trl.attacks.config import attack_from_config
+    from rgcrl_trl.config import load_config
+    from rgcrl_trl.envs import make_env
+    from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
+    from rgcrl_trl.objectives.target_update import PolyakUpdate
+    from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
+    from rgcrl_trl.pipeline import make_agent, make_buffer, make_td3_optimizers, td3_loss_kwargs
+
+    name = "rgcrl" if method == "RGCRL" else "td3_her"
+    cfg = load_config(ROOT / "recipes" / f"config_{name}.yaml",
+                      [f"env.task={task}", f"replay.batch_size={batch}"])
+    torch.manual_seed(0)
+    env = make_env(task, seed=0)
+    actor, critic, normalizer, _ = make_agent(cfg, env)
+    buffer = make_buffer(cfg, env)
+    episodes = random_episodes(fill // T)
+    if task != "PickAndPlace":
+        raise ValueError("build_learning_step: random episodes have PickAndPlace's dimensions")
+    buffer.extend(episodes)
+    normalizer.update(episodes.reshape(-1))
+    if name == "rgcrl":
+        loss = RGCACLoss(actor, critic, **td3_loss_kwargs(cfg, env), beta=cfg.rgcac.beta)
+        attack = attack_from_config(cfg.rgcac.train_attack, actor, cfg.attack, seed=0,
+                                    normalizer=normalizer,
+                                    out_key=loss.tensor_keys.perturbed_observation)
+    else:
+        loss = GoalConditionedTD3Loss(actor, critic, loss_function="l2", **td3_loss_kwargs(cfg, env))
+    loss.make_value_estimator(gamma=cfg.optim.gamma)
+    target = PolyakUpdate(loss, tau=cfg.optim.tau)
+    oa, oc = make_td3_optimizers(cfg, loss)
+    if name == "rgcrl":
+        stepper = RGCACOptimizationStepper(
+            oa, oc, torch.optim.Adam([loss.log_lambda], lr=cfg.rgcac.lr_lambda, fused=True),
+            attack=attack, policy_update_delay=cfg.optim.policy_delay)
+    else:
+        stepper = TD3OptimizationStepper(oa, oc, policy_update_delay=cfg.optim.policy_delay)
+
+    class _Trainer:  # what a stepper reads from torchrl's Trainer
+        loss_module = loss
+        clip_grad_norm, clip_norm, replay_buffer = True, None, None
+
+        @staticmethod
+        def compute_loss(td, method=None):
+            return loss(td) if method is None else getattr(loss, method)(td)
+
+    def learn(sample):
+        stepper.step(_Trainer, sample)
+        target.step()
+
+    def step(learn=learn):
+        learn(buffer.sample())
+    step.learn, step.sample = learn, buffer.sample
+    return step
+
+
+def learner_costs(task: str, repeats: int) -> list[dict]:
+    """CPU ms per learning step (sample + attack + update + target) at each batch size, per
+    gradient sample, and per env step with ``L`` scaled so that the gradient samples per env
+    step stay the paper's 256 (``L = 12800 / batch``, rounded to the nearest int)."""
+    rows = []
+    for method in ("TD3-HER", "RGCRL"):
+        steps = {b: build_learning_step(task, method, b) for b in LEARNER_BATCHES}
+        for step in steps.values():
+            for _ in range(4):
+                step()
+        cpu = {b: [] for b in steps}
+        for _ in range(repeats):       # interleaved rounds: the load changes over time
+            for b, step in steps.items():
+                c0 = time.thread_time()
+                step()
+                step()                 # a pair: one critic-only, one critic + actor step
+                cpu[b].append((time.thread_time() - c0) / 2)
+        for b in steps:
+            ms = statistics.median(cpu[b]) * 1e3
+            L = max(1, round(SAMPLES_PER_ENV_STEP * T / b))
+            rows.append({"method": method, "batch": b, "ms_per_step": ms,
+                         "us_per_sample": ms / b * 1e3, "L": L,
+                         "ms_per_env_step": ms * L / T})
+    return rows
+
+
 # --------------------------------------------------------------------------- HER sampling
 def her_times(fills, repeats: int) -> list[dict]:
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -375,10 +470,45 @@ def attack_times(task: str, repeats: int, update_ms: float | None) -> list[dict]
 
 
 # --------------------------------------------------------------------------- loops
+#: settings of the loops: the paper's (Table I, L = 50) and candidates of the tuned protocol
+LOOP_SETTINGS = {
+    "paper": [],
+    "tuned": ["replay.batch_size=2048", "collector.learning_steps=6"],
+    "tuned L3": ["replay.batch_size=2048", "collector.learning_steps=3"],
+    "push hint": ["replay.batch_size=1024", "collector.learning_steps=12", "optim.gamma=0.95",
+                  "optim.tau=0.05", "optim.action_l2=1.0"],
+}
+#: (method, settings, collection) of each loop; the SB3 row runs first
+LOOPS = [("TD3-HER", "paper", "synchronous"), ("TD3-HER", "paper", "overlapped"),
+         ("TD3-HER", "tuned", "overlapped"),
+         ("RGCRL", "paper", "synchronous"), ("RGCRL", "paper", "overlapped"),
+         ("RGCRL", "tuned", "synchronous"), ("RGCRL", "tuned", "overlapped"),
+         ("RGCRL", "tuned L3", "overlapped"),
+         ("RGCRL", "push hint", "synchronous"), ("RGCRL", "push hint", "overlapped")]
+RECIPES = {"TD3-HER": "td3_her", "RGCRL": "rgcrl"}
+
+
+def children_cpu_s() -> float:
+    """CPU seconds (user + system) of this process's live child processes (the overlapped
+    collector's worker), from ``/proc`` (0 where there is none)."""
+    tick, me, total = os.sysconf("SC_CLK_TCK"), os.getpid(), 0.0
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == me:
+            total += (int(fields[11]) + int(fields[12])) / tick
+    return total
+
+
 def recipe_loop(name: str, task: str, episodes: int, tmp: str, extra=()) -> dict:
     """Steady-state rate of a recipe: wall and CPU time from the end of its first episode to
     the end of its last one (setup, first episode and evaluation excluded), read at
-    ``EpochEvaluation``'s per-episode call."""
+    ``EpochEvaluation``'s per-episode call. ``cpu_s_per_step`` counts this process and its
+    children (an overlapped collector's worker); ``learner_cpu_s_per_step`` this process."""
     from rgcrl_trl.training import EpochEvaluation
 
     module = load_recipe(name)
@@ -389,7 +519,7 @@ def recipe_loop(name: str, task: str, episodes: int, tmp: str, extra=()) -> dict
     marks, call = [], EpochEvaluation.__call__
 
     def marked(self, batch):
-        marks.append((time.perf_counter(), time.process_time()))
+        marks.append((time.perf_counter(), time.process_time(), children_cpu_s()))
         return call(self, batch)
     EpochEvaluation.__call__ = marked
     try:
@@ -398,7 +528,9 @@ def recipe_loop(name: str, task: str, episodes: int, tmp: str, extra=()) -> dict
         EpochEvaluation.__call__ = call
     steps = (len(marks) - 1) * T
     wall, cpu = marks[-1][0] - marks[0][0], marks[-1][1] - marks[0][1]
-    return {"steps_per_s": steps / wall, "cpu_s_per_step": cpu / steps, "wall_s": wall}
+    worker = marks[-1][2] - marks[0][2]
+    return {"wall_env_steps_per_s": steps / wall, "cpu_s_per_step": (cpu + worker) / steps,
+            "learner_cpu_s_per_step": cpu / steps, "wall_s": wall}
 
 
 def sb3_loop(task: str, episodes: int, warmup_episodes: int = 2) -> dict:
@@ -426,14 +558,26 @@ def sb3_loop(task: str, episodes: int, warmup_episodes: int = 2) -> dict:
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     steps = episodes * T
     del model, tenv
-    return {"steps_per_s": steps / wall, "cpu_s_per_step": cpu / steps, "wall_s": wall}
+    return {"wall_env_steps_per_s": steps / wall, "cpu_s_per_step": cpu / steps,
+            "learner_cpu_s_per_step": cpu / steps, "wall_s": wall}
 
 
-def loops(task: str, episodes: int, rgcrl_variants=()) -> list[dict]:
-    """SB3, TD3-HER and RGCRL loops, plus one RGCRL loop per entry of ``rgcrl_variants``
-    (a string of space-separated config overrides, e.g. ``"rgcac.robust_goals=desired"``)."""
-    runs = [("TD3-HER (recipe)", lambda tmp: recipe_loop("td3_her", task, episodes, tmp)),
-            ("RGCRL (recipe)", lambda tmp: recipe_loop("rgcrl", task, episodes, tmp))]
+def loop_name(method: str, settings: str, collection: str) -> str:
+    return f"{method} {settings} {collection}"
+
+
+def loops(task: str, episodes: int, rgcrl_variants=(), selected=None) -> list[dict]:
+    """SB3, then the recipes' loops of :data:`LOOPS` (or those whose names are in
+    ``selected``), plus one synchronous RGCRL loop per entry of ``rgcrl_variants`` (a string
+    of space-separated config overrides, e.g. ``"rgcac.robust_goals=desired"``)."""
+    runs = []
+    for method, settings, collection in LOOPS:
+        name = loop_name(method, settings, collection)
+        if selected and name not in selected:
+            continue
+        extra = [*LOOP_SETTINGS[settings], f"collector.overlap={collection == 'overlapped'}".lower()]
+        runs.append((name, lambda tmp, m=method, e=extra: recipe_loop(RECIPES[m], task, episodes,
+                                                                      tmp, e)))
     for v in rgcrl_variants:
         runs.append((f"RGCRL, {v}", lambda tmp, v=v: recipe_loop("rgcrl", task, episodes, tmp,
                                                                   v.split())))
@@ -445,17 +589,19 @@ def loops(task: str, episodes: int, rgcrl_variants=()) -> list[dict]:
     rows = []
     for name, run in runs:
         with tempfile.TemporaryDirectory() as tmp:   # one run dir per loop: variants share a name
+            load = os.getloadavg()[0]
             r = run(tmp)
-            r["loop"] = name
+            r["loop"], r["loadavg_before"] = name, load
             rows.append(r)
-            print(f"  {name}: {r['steps_per_s']:.1f} env steps/s", flush=True)
+            print(f"  {name}: {r['wall_env_steps_per_s']:.1f} env steps/s (wall), "
+                  f"{r['cpu_s_per_step'] * 1e3:.2f} CPU ms / env step, load {load:.2f}", flush=True)
     sb3 = next((r for r in rows if r["loop"].startswith("SB3")), None)
-    td3 = next(r for r in rows if r["loop"] == "TD3-HER (recipe)")
     for r in rows:
-        r["x_sb3_speed"] = r["steps_per_s"] / sb3["steps_per_s"] if sb3 else float("nan")
+        r["x_sb3_speed"] = (r["wall_env_steps_per_s"] / sb3["wall_env_steps_per_s"]
+                            if sb3 else float("nan"))
         r["x_sb3_speed_cpu"] = (sb3["cpu_s_per_step"] / r["cpu_s_per_step"]) if sb3 else float("nan")
-        r["x_td3_time"] = r["cpu_s_per_step"] / td3["cpu_s_per_step"]
-        r["full_run_min_wall"] = FULL_RUN_STEPS / r["steps_per_s"] / 60
+        r["one_m_steps_h_wall"] = 1e6 / r["wall_env_steps_per_s"] / 3600
+        r["full_run_min_wall"] = FULL_RUN_STEPS / r["wall_env_steps_per_s"] / 60
         r["full_run_min_cpu"] = FULL_RUN_STEPS * r["cpu_s_per_step"] / 60
     return rows
 
@@ -493,8 +639,8 @@ def memory(task: str = "PickAndPlace", transitions: int = 10**6) -> dict:
 
 
 # --------------------------------------------------------------------------- main
-SECTIONS = ("sim", "matmul", "update", "her", "attacks", "loops", "memory", "compile")
-DEFAULT_SECTIONS = SECTIONS[:-1]   # compile: opt-in (minutes of compilation)
+SECTIONS = ("sim", "matmul", "update", "her", "attacks", "loops", "memory", "learner", "compile")
+DEFAULT_SECTIONS = SECTIONS[:-2]   # learner and compile: opt-in (minutes)
 
 
 def main(argv=None):
@@ -508,6 +654,9 @@ def main(argv=None):
     p.add_argument("--rgcrl-variant", action="append", default=[],
                    help="loops: one more RGCRL loop with these space-separated overrides "
                         "(repeatable), e.g. 'rgcac.robust_goals=desired'")
+    p.add_argument("--loop", action="append", default=[],
+                   help="loops: run only the loops of this name (repeatable), e.g. "
+                        "'RGCRL tuned overlapped'; default: all of LOOPS")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     short = args.short
@@ -550,6 +699,14 @@ def main(argv=None):
                                ["compile s (wall)", "eager ms", "compiled ms", "compiled / eager"],
                                [[r["compile_s"], r["eager_ms"], r["compiled_ms"],
                                  r["compiled_ms"] / r["eager_ms"]]]))
+    if "learner" in args.only:
+        rows = res["learner"] = learner_costs(args.task, 5 if short else 20)
+        tables.append(md_table(
+            f"Learning step by batch size, {args.task} (HER sample + attack + update + target; "
+            f"L scaled to {SAMPLES_PER_ENV_STEP:g} gradient samples per env step)",
+            ["method", "batch", "CPU ms / step", "us / sample", "L", "learner ms / env step"],
+            [[r["method"], r["batch"], r["ms_per_step"], r["us_per_sample"], r["L"],
+              r["ms_per_env_step"]] for r in rows]))
     if "her" in args.only:
         rows = res["her"] = her_times((10**4, 10**5, 10**6), 50 if short else 300)
         tables.append(md_table("HER sample, batch 256, PickAndPlace dimensions",
@@ -568,14 +725,15 @@ def main(argv=None):
              for r in rows]))
     if "loops" in args.only:
         rows = res["loops"] = loops(args.task, 10 if short else 24,   # 50-step episodes per loop
-                                    args.rgcrl_variant)
+                                    args.rgcrl_variant, args.loop)
         tables.append(md_table(
-            f"Training loops, {args.task}, L = 50 learning steps per 50-step episode, batch 256",
-            ["loop", "CPU ms / env step", "x SB3 speed (CPU)", "x TD3-HER time (CPU)",
-             "env steps/s (wall)", "x SB3 speed (wall)", "full run, min (CPU)",
-             "full run, min (wall)"],
-            [[r["loop"], r["cpu_s_per_step"] * 1e3, r["x_sb3_speed_cpu"], r["x_td3_time"],
-              r["steps_per_s"], r["x_sb3_speed"], r["full_run_min_cpu"], r["full_run_min_wall"]]
+            f"Training loops, {args.task}, the whole machine ({os.cpu_count()} cores); "
+            f"settings: " + "; ".join(f"{k}: {' '.join(v) or 'batch 256, L 50 (Table I)'}"
+                                      for k, v in LOOP_SETTINGS.items()),
+            ["loop", "env steps/s (wall)", "x SB3 (wall)", "CPU ms / env step (all processes)",
+             "learner CPU ms / env step", "1 M steps, h (wall)", "load before"],
+            [[r["loop"], r["wall_env_steps_per_s"], r["x_sb3_speed"], r["cpu_s_per_step"] * 1e3,
+              r["learner_cpu_s_per_step"] * 1e3, r["one_m_steps_h_wall"], r["loadavg_before"]]
              for r in rows]))
     if "memory" in args.only:
         r = res["memory"] = memory(args.task, 10**6)
