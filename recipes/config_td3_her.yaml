@@ -66,4 +66,6 @@ checkpoint:
   every_epochs: 1          # write <out_dir>/<exp_name>/state.pt (everything needed to resume) every this many epochs
   keep_state: false        # keep state.pt (replay buffer included) after the run completes
 resume: false              # continue the killed / stopped run in <out_dir>/<exp_name> from its state.pt
+device: cpu                # where the learner (networks, losses, optimisers) and the replay buffer live: "cpu" | "cuda" |
+                           # "cuda:<n>"; the simulator and the collector stay on the CPU (cuda: unmeasured, docs/benchmarks_overlap.md)
 threads: 1                 # torch.set_num_threads (2 threads oversubscribed a shared 2-core machine: 3.5 vs ~65 env steps/s, docs/RESULTS.md)

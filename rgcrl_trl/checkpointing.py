@@ -202,7 +202,7 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 #: fields added to the configs after runs were saved, with the value that reproduces what
 #: those runs did: a saved config without the field resumes when the current value is it
 ADDED_FIELDS = {"rgcac.train_attack": "mixed", "optim.action_l2": 0.0,
-                "collector.overlap": False}
+                "collector.overlap": False, "device": "cpu"}
 
 
 def config_differences(saved: dict, current: dict) -> list[str]:

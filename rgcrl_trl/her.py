@@ -265,11 +265,12 @@ def make_her_replay_buffer(
     strategy: str = "future",
     generator: torch.Generator | None = None,
     prefetch: int | None = None,
+    device: str | torch.device = "cpu",
 ) -> HindsightReplayBuffer:
     """A :class:`HindsightReplayBuffer` of whole episodes with :class:`HERTransform` attached.
 
     ``buffer_transitions`` counts transitions (Table I: 1e6); the storage holds
-    ``buffer_transitions // episode_length`` episodes.
+    ``buffer_transitions // episode_length`` episodes, on ``device``.
     """
     from torchrl.data.replay_buffers import RandomSampler
 
@@ -282,7 +283,7 @@ def make_her_replay_buffer(
     if not (isinstance(batch_size, int) and batch_size > 0):
         raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
     return HindsightReplayBuffer(
-        storage=RowPackedTensorStorage(n_episodes),   # all keys of a step in one row
+        storage=RowPackedTensorStorage(n_episodes, device=device),   # a step's keys in one row
         sampler=RandomSampler(),
         batch_size=batch_size,
         transform=HERTransform(reward_fn, episode_length, relabel_ratio=relabel_ratio,

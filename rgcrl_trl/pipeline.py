@@ -30,6 +30,8 @@ from rgcrl_trl.trainer_access import (optim_count, registered_modules, run_shutd
                                       stop_requested)
 
 EVAL_SEED_OFFSET = 10_000
+#: recipes whose learner may run on another device (``device=cuda``)
+DEVICE_RECIPES = ("td3_her", "rgcrl")
 #: the overlapped collector's worker seeds its torch RNG (exploration noise) with env.seed + this
 COLLECTOR_SEED_OFFSET = 20_000
 
@@ -42,6 +44,9 @@ def setup_run(cfg, method: str):
     saved is overwritten, and a run that another process is training (``run_dir/.lock``)."""
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.env.seed)
+    if learner_device(cfg).type != "cpu" and method not in DEVICE_RECIPES:   # fails before any work
+        raise ConfigError(f"device={cfg.device!r}: the {method} recipe runs on the CPU only "
+                          f"(device={cfg.device} is wired for {list(DEVICE_RECIPES)})")
     exp_name = cfg.logger.exp_name or f"{method}_{cfg.env.task}_s{cfg.env.seed}"
     run_dir = Path(cfg.logger.out_dir) / exp_name
     state, final = run_dir / STATE_FILE, run_dir / CHECKPOINT_FILE
@@ -64,6 +69,24 @@ def setup_run(cfg, method: str):
     return run_dir, make_logger(cfg, run_dir, exp_name, wandb_id=wandb_id)
 
 
+def learner_device(cfg) -> torch.device:
+    """``device``: where the networks, losses, optimisers and the replay buffer live; the
+    envs and the collector stay on the CPU. Raises :class:`ConfigError` for a device string
+    torch does not know or a CUDA device this machine does not have."""
+    try:
+        device = torch.device(cfg.device)
+    except (RuntimeError, TypeError):
+        raise ConfigError(f"device={cfg.device!r} is invalid: must be 'cpu', 'cuda' or "
+                          f"'cuda:<index>'") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device={cfg.device!r} is invalid: must be 'cpu', 'cuda' or "
+                          f"'cuda:<index>'")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device={cfg.device!r}: this torch ({torch.__version__}) sees no "
+                          f"CUDA device; use device=cpu")
+    return device
+
+
 def eval_seed(cfg) -> int:
     """The test seed of a run: every evaluation (per epoch and final, clean and attacked)
     re-seeds the evaluation env with it, so that its figures depend on the weights and this
@@ -72,10 +95,12 @@ def eval_seed(cfg) -> int:
 
 
 def make_envs(cfg):
-    """``(train_env, eval_env)``; the evaluation env has its own seed."""
+    """``(train_env, eval_env)``; the evaluation env has its own seed. Both simulate on the
+    CPU; the evaluation env hands its tensors over on ``device`` (the actor's)."""
     T = cfg.env.episode_steps
     env = make_env(cfg.env.task, seed=cfg.env.seed, max_episode_steps=T)
-    eval_env = make_env(cfg.env.task, seed=eval_seed(cfg), max_episode_steps=T)
+    eval_env = make_env(cfg.env.task, seed=eval_seed(cfg), max_episode_steps=T,
+                        device=learner_device(cfg))
     return env, eval_env
 
 
@@ -87,6 +112,9 @@ def make_agent(cfg, env):
     actor, critic, normalizer = make_actor_critic(env)
     behaviour = make_exploration_policy(actor, env, cfg.collector.exploration_sigma,
                                         cfg.collector.random_action_prob)
+    device = learner_device(cfg)
+    for module in (behaviour, critic, normalizer):   # (the normaliser is no submodule)
+        module.to(device)
     return actor, critic, normalizer, behaviour
 
 
@@ -104,8 +132,10 @@ def make_collector(cfg, env, policy, normalizer=None):
     one episode (the rule is in :mod:`rgcrl_trl.collection`)."""
     T = cfg.env.episode_steps
     if not cfg.collector.overlap:
+        devices = {} if learner_device(cfg).type == "cpu" else {
+            "env_device": "cpu", "policy_device": learner_device(cfg), "storing_device": "cpu"}
         return Collector(env, policy, frames_per_batch=T, total_frames=total_frames(cfg),
-                         auto_register_policy_transforms=False)
+                         auto_register_policy_transforms=False, **devices)
     if not isinstance(env, GymWrapper):
         raise ConfigError(f"collector.overlap=true: the worker builds the train env with "
                           f"make_env, but this recipe collects on a {type(env).__name__}; "
@@ -136,7 +166,8 @@ def make_buffer(cfg, env, reward_fn=None, *, recompute_rewards: bool = True):
                                   buffer_transitions=cfg.replay.buffer_transitions,
                                   batch_size=cfg.replay.batch_size,
                                   relabel_ratio=cfg.replay.relabel_ratio,
-                                  strategy=cfg.replay.her_strategy)
+                                  strategy=cfg.replay.her_strategy,
+                                  device=learner_device(cfg))
 
 
 def trainable(params):
@@ -147,7 +178,8 @@ def trainable(params):
 def td3_loss_kwargs(cfg, env) -> dict:
     """The TD3Loss arguments every TD3-based recipe shares: twin critics, target smoothing,
     the optional action penalty."""
-    return {"action_spec": env.full_action_spec["action"], "num_qvalue_nets": 2,
+    return {"action_spec": env.full_action_spec["action"].to(learner_device(cfg)),
+            "num_qvalue_nets": 2,
             "policy_noise": cfg.optim.policy_noise, "noise_clip": cfg.optim.noise_clip,
             "action_l2": cfg.optim.action_l2}
 

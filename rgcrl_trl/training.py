@@ -51,10 +51,12 @@ class NormalizerHook(TrainerHookBase):
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
         if self.normalizer is not None:
-            self.normalizer.obs.update(batch.get(self.normalizer.obs_key))
-            goals = torch.cat([batch.get(self.normalizer.goal_key).reshape(-1, self.normalizer.goal.mean.numel()),
-                               batch.get(self.achieved_goal_key).reshape(-1, self.normalizer.goal.mean.numel())])
-            self.normalizer.goal.update(goals)
+            device = self.normalizer.obs.mean.device   # the learner's (the episode's: the CPU)
+            self.normalizer.obs.update(batch.get(self.normalizer.obs_key).to(device))
+            dim = self.normalizer.goal.mean.numel()
+            goals = torch.cat([batch.get(self.normalizer.goal_key).reshape(-1, dim),
+                               batch.get(self.achieved_goal_key).reshape(-1, dim)])
+            self.normalizer.goal.update(goals.to(device))
         return batch
 
     def state_dict(self) -> dict[str, Any]:

@@ -123,3 +123,36 @@ def test_an_overlapped_run_killed_and_resumed_ends_with_the_uninterrupted_weight
         assert torch.equal(got["loss"][key], ref["loss"][key]), key
     for key in ref["normalizer"]:
         assert torch.equal(got["normalizer"][key], ref["normalizer"][key]), key
+
+
+@pytest.mark.slow
+def test_device_cpu_given_explicitly_trains_as_the_default(tmp_path):
+    """``device=cpu``: the learner, its optimisers and the replay buffer on the device named,
+    the same run as the default (the device path on a machine without a GPU)."""
+    recipe = load_recipe("rgcrl")
+    weights = []
+    for name, extra in (("default", []), ("cpu", ["device=cpu"])):
+        ev = recipe.main([*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}",
+                          f"logger.exp_name={name}", *extra])
+        assert ev.final_artifacts.completed
+        weights.append(load_checkpoint(tmp_path / name / "checkpoint.pt")["loss"])
+    for key in weights[0]:
+        assert torch.equal(weights[0][key], weights[1][key]), key
+        assert weights[1][key].device.type == "cpu"
+
+
+@pytest.mark.parametrize("device, message", [
+    ("tpu", "device='tpu' is invalid"),
+    ("cuda:x", "device='cuda:x' is invalid"),
+])
+def test_a_bad_device_is_named(device, message, tmp_path):
+    with pytest.raises(ConfigError, match=message):
+        load_recipe("td3_her").main([*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}",
+                                     f"device={device}"])
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA device")
+def test_device_cuda_without_a_gpu_says_so(tmp_path):
+    with pytest.raises(ConfigError, match="sees no CUDA device; use device=cpu"):
+        load_recipe("rgcrl").main([*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}",
+                                   "device=cuda"])
