@@ -47,6 +47,7 @@ from __future__ import annotations
 import copy
 import io
 import signal
+import time
 import traceback
 from collections import OrderedDict
 from typing import Any, Callable
@@ -202,6 +203,7 @@ class OverlappedCollector(BaseCollector):
         self._in_flight = False       # an episode was asked for and not received yet
         self._ready: dict | None = None    # a received episode not yielded yet, with its state
         self._worker_state: dict | None = None   # the worker's RNGs after its latest episode
+        self.wait_s = 0.0   # wall seconds the learner waited for episodes (collection not hidden)
         # a deep copy on the CPU: pickling for the worker must not move the learner's own
         # tensors into shared memory, where the worker would read them as they change
         # (one deepcopy of them all, so the copied policy reads the copied normaliser)
@@ -221,7 +223,14 @@ class OverlappedCollector(BaseCollector):
     def _send(self, kind: str, payload=None) -> None:
         if self._closed:
             raise RuntimeError("OverlappedCollector: used after shutdown()")
-        self._conn.send_bytes(_dumps((kind, payload)))
+        try:
+            self._conn.send_bytes(_dumps((kind, payload)))
+        except (BrokenPipeError, ConnectionResetError):
+            self._proc.join(5)
+            raise RuntimeError(f"the collector's worker process died (exit code "
+                               f"{self._proc.exitcode}) before the learner's {kind!r} request; "
+                               f"a script that builds it needs an `if __name__ == "
+                               f"'__main__':` guard (it is started with 'spawn')") from None
 
     def _recv(self, expect: str):
         while not self._conn.poll(_POLL_S):
@@ -249,7 +258,9 @@ class OverlappedCollector(BaseCollector):
         self._in_flight = True
 
     def _receive_episode(self) -> dict:
+        t0 = time.perf_counter()
         got = self._recv("episode")
+        self.wait_s += time.perf_counter() - t0
         self._in_flight = False
         self._worker_state = got["worker"]
         return got
