@@ -475,6 +475,7 @@ LOOP_SETTINGS = {
     "paper": [],
     "tuned": ["replay.batch_size=2048", "collector.learning_steps=6"],
     "tuned L3": ["replay.batch_size=2048", "collector.learning_steps=3"],
+    "tuned L2": ["replay.batch_size=2048", "collector.learning_steps=2"],   # --loop only
     "push hint": ["replay.batch_size=1024", "collector.learning_steps=12", "optim.gamma=0.95",
                   "optim.tau=0.05", "optim.action_l2=1.0"],
 }
@@ -571,10 +572,20 @@ def loops(task: str, episodes: int, rgcrl_variants=(), selected=None) -> list[di
     ``selected``), plus one synchronous RGCRL loop per entry of ``rgcrl_variants`` (a string
     of space-separated config overrides, e.g. ``"rgcac.robust_goals=desired"``)."""
     runs = []
-    for method, settings, collection in LOOPS:
+    chosen = LOOPS
+    if selected:   # any "<method> <settings> <collection>" of RECIPES x LOOP_SETTINGS
+        chosen = []
+        for name in selected:
+            method, _, rest = name.partition(" ")
+            settings, _, collection = rest.rpartition(" ")
+            if (method not in RECIPES or settings not in LOOP_SETTINGS
+                    or collection not in ("synchronous", "overlapped")):
+                raise SystemExit(f"--loop {name!r}: must be '<method> <settings> <collection>' "
+                                 f"with a method of {list(RECIPES)}, settings of "
+                                 f"{list(LOOP_SETTINGS)}, collection synchronous|overlapped")
+            chosen.append((method, settings, collection))
+    for method, settings, collection in chosen:
         name = loop_name(method, settings, collection)
-        if selected and name not in selected:
-            continue
         extra = [*LOOP_SETTINGS[settings], f"collector.overlap={collection == 'overlapped'}".lower()]
         runs.append((name, lambda tmp, m=method, e=extra: recipe_loop(RECIPES[m], task, episodes,
                                                                       tmp, e)))
@@ -655,8 +666,8 @@ def main(argv=None):
                    help="loops: one more RGCRL loop with these space-separated overrides "
                         "(repeatable), e.g. 'rgcac.robust_goals=desired'")
     p.add_argument("--loop", action="append", default=[],
-                   help="loops: run only the loops of this name (repeatable), e.g. "
-                        "'RGCRL tuned overlapped'; default: all of LOOPS")
+                   help="loops: run only this loop (repeatable), '<method> <settings> "
+                        "<collection>', e.g. 'RGCRL tuned overlapped'; default: all of LOOPS")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     short = args.short
