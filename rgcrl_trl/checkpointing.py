@@ -82,6 +82,11 @@ def atomic_write_json(obj: Any, path: str | Path, indent: int = 2) -> None:
         fh.write(json.dumps(obj, indent=indent, default=float).encode())
 
 
+class DamagedFileError(ValueError):
+    """A file that is not a whole ``torch.save`` file (empty, cut short, a broken zip archive,
+    as opposed to one holding an object ``weights_only`` refuses); the message says what to do."""
+
+
 def load_checkpoint(path: str | Path, kind: str | None = "checkpoint") -> dict:
     """Load a ``checkpoint.pt`` (or, ``kind="state"``, a ``state.pt``; ``kind="policy"``, a
     released policy of :mod:`rgcrl_trl.export`; ``kind=None``: any) with
@@ -93,9 +98,13 @@ def load_checkpoint(path: str | Path, kind: str | None = "checkpoint") -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # pickle.UnpicklingError and friends
+        reason = (str(err).strip().splitlines() or [type(err).__name__])[0].split(". ")[0]
+        if isinstance(err, EOFError) or "PytorchStreamReader" in str(err):
+            raise DamagedFileError(
+                f"{str(path)!r} is damaged (truncated?): delete it to start over, or restore "
+                f"it from a copy ({reason})") from None
         raise ValueError(
-            f"refusing to load {str(path)!r}: it is not a plain-weights {what} "
-            f"({str(err).strip().splitlines()[0]})"
+            f"refusing to load {str(path)!r}: it is not a plain-weights {what} ({reason})"
         ) from None
     kinds = ("checkpoint", "state", "policy") if kind is None else (kind,)
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT \
@@ -194,7 +203,8 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 #: fields added to the configs after runs were saved, with the value that reproduces what
 #: those runs did: a saved config without the field resumes when the current value is it
 ADDED_FIELDS = {"rgcac.train_attack": "mixed", "optim.action_l2": 0.0, "env.grasp_start": 0.0,
-                "protocol": "paper", "attack.blackbox_surrogate": "closed_form"}
+                "protocol": "paper", "attack.blackbox_surrogate": "closed_form",
+                "collector.overlap": False, "device": "cpu"}
 
 
 def config_differences(saved: dict, current: dict) -> list[str]:

@@ -6,14 +6,17 @@ trainer, standard hooks) is built here from the shared config sections.
 """
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import torch
 from torchrl.collectors import Collector
+from torchrl.envs import GymWrapper
 from torchrl.trainers import TargetNetUpdaterHook, Trainer
 
 from rgcrl_trl.checkpointing import (CHECKPOINT_FILE, STATE_FILE, STOPPED, RunState,
                                     lock_run_dir, release_run_locks, saved_wandb_id)
+from rgcrl_trl.collection import OverlappedCollector
 from rgcrl_trl.config import ConfigError
 from rgcrl_trl.envs import goal_reward_fn, make_env
 from rgcrl_trl.attacks.config import make_mixed_attack  # noqa: F401 (recipes' import)
@@ -27,6 +30,10 @@ from rgcrl_trl.trainer_access import (optim_count, registered_modules, run_shutd
                                       stop_requested)
 
 EVAL_SEED_OFFSET = 10_000
+#: recipes whose learner may run on another device (``device=cuda``)
+DEVICE_RECIPES = ("td3_her", "rgcrl")
+#: the overlapped collector's worker seeds its torch RNG (exploration noise) with env.seed + this
+COLLECTOR_SEED_OFFSET = 20_000
 
 
 def setup_run(cfg, method: str):
@@ -37,6 +44,9 @@ def setup_run(cfg, method: str):
     saved is overwritten, and a run that another process is training (``run_dir/.lock``)."""
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.env.seed)
+    if learner_device(cfg).type != "cpu" and method not in DEVICE_RECIPES:   # fails before any work
+        raise ConfigError(f"device={cfg.device!r}: the {method} recipe runs on the CPU only "
+                          f"(device={cfg.device} is wired for {list(DEVICE_RECIPES)})")
     exp_name = cfg.logger.exp_name or f"{method}_{cfg.env.task}_s{cfg.env.seed}"
     run_dir = Path(cfg.logger.out_dir) / exp_name
     state, final = run_dir / STATE_FILE, run_dir / CHECKPOINT_FILE
@@ -46,7 +56,10 @@ def setup_run(cfg, method: str):
             done = " (the run completed: its checkpoint.pt is there)" if final.is_file() else ""
             raise ConfigError(f"resume=true but there is no checkpoint to resume from: "
                               f"{str(state)!r} does not exist{done}")
-        wandb_id = saved_wandb_id(run_dir)
+        try:
+            wandb_id = saved_wandb_id(run_dir)
+        except ValueError as err:   # damaged, or not a state.pt: one line, not a traceback
+            raise ConfigError(str(err)) from None
     else:
         if state.is_file() or final.is_file():
             raise ConfigError(f"{str(run_dir)!r} already holds a run ({state.name if state.is_file() else final.name}); "
@@ -56,6 +69,24 @@ def setup_run(cfg, method: str):
     return run_dir, make_logger(cfg, run_dir, exp_name, wandb_id=wandb_id)
 
 
+def learner_device(cfg) -> torch.device:
+    """``device``: where the networks, losses, optimisers and the replay buffer live; the
+    envs and the collector stay on the CPU. Raises :class:`ConfigError` for a device string
+    torch does not know or a CUDA device this machine does not have."""
+    try:
+        device = torch.device(cfg.device)
+    except (RuntimeError, TypeError):
+        raise ConfigError(f"device={cfg.device!r} is invalid: must be 'cpu', 'cuda' or "
+                          f"'cuda:<index>'") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device={cfg.device!r} is invalid: must be 'cpu', 'cuda' or "
+                          f"'cuda:<index>'")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device={cfg.device!r}: this torch ({torch.__version__}) sees no "
+                          f"CUDA device; use device=cpu")
+    return device
+
+
 def eval_seed(cfg) -> int:
     """The test seed of a run: every evaluation (per epoch and final, clean and attacked)
     re-seeds the evaluation env with it, so that its figures depend on the weights and this
@@ -63,13 +94,21 @@ def eval_seed(cfg) -> int:
     return int(cfg.env.seed) + EVAL_SEED_OFFSET
 
 
+def train_env_kwargs(cfg) -> dict:
+    """:func:`~rgcrl_trl.envs.make_env`'s arguments for the training env (in this process or
+    in the overlapped collector's worker)."""
+    return {"seed": cfg.env.seed, "max_episode_steps": cfg.env.episode_steps,
+            "grasp_start": cfg.env.get("grasp_start", 0.0)}
+
+
 def make_envs(cfg):
     """``(train_env, eval_env)``; the evaluation env has its own seed and always starts from
-    panda-gym's reset (``env.grasp_start`` applies to the training env only)."""
+    panda-gym's reset (``env.grasp_start`` applies to the training env only). Both simulate
+    on the CPU; the evaluation env hands its tensors over on ``device`` (the actor's)."""
     T = cfg.env.episode_steps
-    env = make_env(cfg.env.task, seed=cfg.env.seed, max_episode_steps=T,
-                   grasp_start=cfg.env.get("grasp_start", 0.0))
-    eval_env = make_env(cfg.env.task, seed=eval_seed(cfg), max_episode_steps=T)
+    env = make_env(cfg.env.task, **train_env_kwargs(cfg))
+    eval_env = make_env(cfg.env.task, seed=eval_seed(cfg), max_episode_steps=T,
+                        device=learner_device(cfg))
     return env, eval_env
 
 
@@ -81,6 +120,9 @@ def make_agent(cfg, env):
     actor, critic, normalizer = make_actor_critic(env)
     behaviour = make_exploration_policy(actor, env, cfg.collector.exploration_sigma,
                                         cfg.collector.random_action_prob)
+    device = learner_device(cfg)
+    for module in (behaviour, critic, normalizer):   # (the normaliser is no submodule)
+        module.to(device)
     return actor, critic, normalizer, behaviour
 
 
@@ -88,10 +130,29 @@ def total_frames(cfg) -> int:
     return cfg.collector.epochs * cfg.collector.episodes_per_epoch * cfg.env.episode_steps
 
 
-def make_collector(cfg, env, policy) -> Collector:
-    """One whole episode per batch (``frames_per_batch = T``), so a batch is one buffer element."""
-    return Collector(env, policy, frames_per_batch=cfg.env.episode_steps,
-                     total_frames=total_frames(cfg), auto_register_policy_transforms=False)
+def make_collector(cfg, env, policy, normalizer=None):
+    """One whole episode per batch (``frames_per_batch = T``), so a batch is one buffer element.
+
+    ``collector.overlap=false`` (default): torchrl's ``Collector`` on ``env``, in this process.
+    ``collector.overlap=true``: an :class:`~rgcrl_trl.collection.OverlappedCollector`, whose
+    worker process builds its own copy of the train env (the task, ``env.seed``) and runs a
+    copy of ``policy`` and of its shared ``normalizer``, synced between episodes with a lag of
+    one episode (the rule is in :mod:`rgcrl_trl.collection`)."""
+    T = cfg.env.episode_steps
+    if not cfg.collector.overlap:
+        devices = {} if learner_device(cfg).type == "cpu" else {
+            "env_device": "cpu", "policy_device": learner_device(cfg), "storing_device": "cpu"}
+        return Collector(env, policy, frames_per_batch=T, total_frames=total_frames(cfg),
+                         auto_register_policy_transforms=False, **devices)
+    if not isinstance(env, GymWrapper):
+        raise ConfigError(f"collector.overlap=true: the worker builds the train env with "
+                          f"make_env, but this recipe collects on a {type(env).__name__}; "
+                          f"use collector.overlap=false")
+    return OverlappedCollector(
+        functools.partial(make_env, cfg.env.task, **train_env_kwargs(cfg)),
+        policy, frames_per_batch=T, total_frames=total_frames(cfg),
+        seed=int(cfg.env.seed) + COLLECTOR_SEED_OFFSET,
+        sync={} if normalizer is None else {"normalizer": normalizer})
 
 
 def make_buffer(cfg, env, reward_fn=None, *, recompute_rewards: bool = True):
@@ -113,7 +174,8 @@ def make_buffer(cfg, env, reward_fn=None, *, recompute_rewards: bool = True):
                                   buffer_transitions=cfg.replay.buffer_transitions,
                                   batch_size=cfg.replay.batch_size,
                                   relabel_ratio=cfg.replay.relabel_ratio,
-                                  strategy=cfg.replay.her_strategy)
+                                  strategy=cfg.replay.her_strategy,
+                                  device=learner_device(cfg))
 
 
 def trainable(params):
@@ -124,7 +186,8 @@ def trainable(params):
 def td3_loss_kwargs(cfg, env) -> dict:
     """The TD3Loss arguments every TD3-based recipe shares: twin critics, target smoothing,
     the optional action penalty."""
-    return {"action_spec": env.full_action_spec["action"], "num_qvalue_nets": 2,
+    return {"action_spec": env.full_action_spec["action"].to(learner_device(cfg)),
+            "num_qvalue_nets": 2,
             "policy_noise": cfg.optim.policy_noise, "noise_clip": cfg.optim.noise_clip,
             "action_l2": cfg.optim.action_l2}
 
@@ -184,9 +247,12 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
                                  train_metrics=lambda: dict(train_log.last),
                                  seed=eval_seed(cfg))
     evaluation.register(trainer)
+    envs = {"eval": eval_env}
+    if not isinstance(trainer.collector, OverlappedCollector):   # (its worker's env is saved
+        envs = {"train": trainer.collector.env, **envs}          # in the collector's state)
     run_state = RunState(run_dir, cfg_to_dict(cfg),
                          every_episodes=cfg.checkpoint.every_epochs * cfg.collector.episodes_per_epoch,
-                         envs={"train": trainer.collector.env, "eval": eval_env},
+                         envs=envs,
                          generators=generators, logger=logger)
     run_state.register(trainer)  # after the evaluation: a saved epoch includes its evaluation
     ReplayRefill(buffer, cfg.replay.refill_transitions, episode_steps=T,
@@ -246,6 +312,8 @@ def train(trainer) -> bool:
             trainer.train()
         return not stop_requested(trainer)
     finally:
+        if isinstance(trainer.collector, OverlappedCollector):
+            trainer.collector.shutdown()   # (a resumed, finished run never started it)
         release_run_locks()
 
 
