@@ -70,6 +70,8 @@ def test_config_validates_grasp_start_and_trains_with_it_only():
         validate(load_config("recipes/config_td3_her.yaml", ["env.grasp_start=2.0"]))
     cfg = validate(load_config("recipes/config_td3_her.yaml",
                                ["env.task=PickAndPlace", "env.grasp_start=1.0"]))
+    from rgcrl_trl.pipeline import train_env_kwargs   # the overlapped worker's train env too
+    assert train_env_kwargs(cfg)["grasp_start"] == 1.0
     env, eval_env = make_envs(cfg)
     assert float(env.reset()["observation"][FINGER_WIDTH]) > 0.02      # training env: grasped
     assert float(eval_env.reset()["observation"][FINGER_WIDTH]) < 1e-3  # test env: normal reset
