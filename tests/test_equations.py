@@ -1,0 +1,351 @@
+"""The paper's equations, each checked against numbers worked out here from first principles.
+
+The expected values never come from the code under test: the networks are evaluated by hand
+from their own parameter tensors (``x @ W.T + b``, ReLU, ``tanh``, the action box written
+out below), and every target, mean, minimum and step is computed in the test. A loss that
+reads one critic twice, a maximum for a minimum, an unclipped smoothing noise, a critic that
+is not detached, a dual step of the wrong sign, or a budget on the wrong block fails here.
+
+Eq. numbers are the paper's: 2 (the budgets), 4 (f), 14-17 (critic target and loss), 24-25
+(actor loss), 26 (dual step).
+"""
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.data import Bounded, Composite, Unbounded
+
+from rgcrl_trl.attacks import PerturbationSet, PolicyDivergence, make_attack
+from rgcrl_trl.models import make_actor_critic
+from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
+from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
+
+OBS, GOAL, B = 4, 3, 6
+LOW, HIGH = torch.tensor([-1.0, -0.5]), torch.tensor([1.0, 1.5])  # an asymmetric box
+GAMMA, POLICY_NOISE, NOISE_CLIP, BETA = 0.9, 0.4, 0.25, 0.1
+
+
+class _SpecEnv:
+    """The specs the model factories read."""
+    observation_spec = Composite(observation=Unbounded(shape=(OBS,)),
+                                 desired_goal=Unbounded(shape=(GOAL,)))
+    full_action_spec = Composite(action=Bounded(low=LOW, high=HIGH, shape=(2,)))
+
+
+def hand_batch(seed=0):
+    """A 6-sample batch; sample 2 is terminal, rewards are 0 or -1."""
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(B, OBS, generator=g)
+    terminated = torch.zeros(B, 1, dtype=torch.bool)
+    terminated[2] = True
+    return TensorDict({
+        "observation": obs, "desired_goal": torch.randn(B, GOAL, generator=g),
+        "action": LOW + (HIGH - LOW) * torch.rand(B, 2, generator=g),
+        "observation_perturbed": obs + 0.3 * torch.randn(B, OBS, generator=g),
+        "next": {"observation": torch.randn(B, OBS, generator=g) * 1.5,
+                 "desired_goal": torch.randn(B, GOAL, generator=g),
+                 "reward": torch.tensor([[0.0], [-1.0], [-1.0], [0.0], [-1.0], [-1.0]]),
+                 "done": terminated.clone(), "terminated": terminated},
+    }, [B])
+
+
+def make_loss(cls=RGCACLoss, **kw):
+    """Project networks (one hidden layer of 8, normaliser fitted), targets moved away from
+    the online networks so that reading the wrong set shows."""
+    torch.manual_seed(0)
+    actor, critic, normalizer = make_actor_critic(_SpecEnv(), hidden=(8,))
+    g = torch.Generator().manual_seed(1)
+    normalizer.update(TensorDict(observation=torch.randn(200, OBS, generator=g) * 2 + 0.5,
+                                 desired_goal=torch.randn(200, GOAL, generator=g), batch_size=[200]))
+    extra = dict(beta=BETA) if cls is RGCACLoss else {}
+    loss = cls(actor, critic, action_spec=_SpecEnv.full_action_spec["action"], num_qvalue_nets=2,
+               policy_noise=POLICY_NOISE, noise_clip=NOISE_CLIP, loss_function="l2",
+               **extra, **kw)
+    loss.make_value_estimator(gamma=GAMMA)
+    with torch.no_grad():
+        for params in (loss.target_actor_network_params, loss.target_qvalue_network_params):
+            for k, p in params.items(True, True):
+                if k[:2] == ("module", "mlp"):      # weights only: the box buffers stay
+                    p.add_(0.1 * torch.randn(p.shape, generator=g))
+        last = max(k for k in loss.target_actor_network_params.keys(True, True)
+                   if k[:2] == ("module", "mlp"))[:3]
+        for name in ("weight", "bias"):     # a saturated target actor: a' leaves the box
+            loss.target_actor_network_params[(*last, name)].mul_(6.0)
+        for k, p in loss.target_qvalue_network_params.items(True, True):
+            if k[:2] == ("module", "mlp"):  # twin targets that cross: the same net, with
+                p[1] = p[0] + (0.5 * torch.randn(p[0].shape, generator=g)  # other input weights
+                               if k[2:] == ("0", "weight") else 0)
+    return loss, normalizer
+
+
+# ------------------------------------------------------------------ networks by hand
+def _mlp(x, params, z=None):
+    """The Linear/ReLU stack stored under ("module", "mlp", i) of ``params`` (critic ``z``)."""
+    layers = sorted({int(k[2]) for k in params.keys(True, True)
+                     if k[:2] == ("module", "mlp") and k[-1] == "weight"})
+    for j, i in enumerate(layers):
+        w, b = params["module", "mlp", str(i), "weight"], params["module", "mlp", str(i), "bias"]
+        if z is not None:
+            w, b = w[z], b[z]
+        x = x @ w.T + b
+        if j < len(layers) - 1:
+            x = torch.relu(x)
+    return x
+
+
+def _norm(normalizer, obs, goal):
+    o = ((obs - normalizer.obs.mean.float()) / normalizer.obs.std).clamp(-5, 5)
+    g = ((goal - normalizer.goal.mean.float()) / normalizer.goal.std).clamp(-5, 5)
+    return o, g
+
+
+def pi(params, normalizer, obs, goal):
+    """``a = (high - low) / 2 * tanh(MLP([s, g])) + (high + low) / 2``."""
+    o, g = _norm(normalizer, obs, goal)
+    return (HIGH - LOW) / 2 * torch.tanh(_mlp(torch.cat([o, g], -1), params)) + (HIGH + LOW) / 2
+
+
+def q(params, z, normalizer, obs, goal, action):
+    """``Q_z(s, a, g) = MLP_z([s, g, 2 a / (high - low)])``, shape ``[B]``."""
+    o, g = _norm(normalizer, obs, goal)
+    return _mlp(torch.cat([o, g, action * 2 / (HIGH - LOW)], -1), params, z).squeeze(-1)
+
+
+def leaves(params):
+    return [p for p in params.values(True, True) if p.requires_grad]
+
+
+# ------------------------------------------------------------------ Eq. 14-17
+@pytest.mark.parametrize("cls", [RGCACLoss, GoalConditionedTD3Loss])
+def test_critic_loss_is_clipped_double_q_on_the_smoothed_target_action(cls):
+    """Eq. 16: a' = clip(pi'(s'||g) + clip(c nu, -nc, nc), low, high); Eq. 15:
+    y = r + gamma (1 - terminated) min_z Q'_z(s', a', g); Eq. 14: sum_z mean_b (Q_z - y)^2."""
+    loss, norm = make_loss(cls)
+    td = hand_batch()
+    torch.manual_seed(11)
+    nu = torch.randn(B, 2)                 # the loss's first draw: randn_like(action)
+    torch.manual_seed(11)
+    got, meta = loss.value_loss(td.clone())
+
+    with torch.no_grad():
+        eps = (POLICY_NOISE * nu).clamp(-NOISE_CLIP, NOISE_CLIP)
+        s1, g1 = td["next", "observation"], td["next", "desired_goal"]
+        raw = pi(loss.target_actor_network_params, norm, s1, g1) + eps
+        a1 = torch.maximum(torch.minimum(raw, HIGH), LOW)
+        tq = [q(loss.target_qvalue_network_params, z, norm, s1, g1, a1) for z in (0, 1)]
+        not_done = 1.0 - td["next", "terminated"].squeeze(-1).float()
+        y = td["next", "reward"].squeeze(-1) + GAMMA * not_done * torch.minimum(*tq)
+        cur = [q(loss.qvalue_network_params, z, norm, td["observation"], td["desired_goal"],
+                 td["action"]) for z in (0, 1)]
+        expected = ((cur[0] - y) ** 2 + (cur[1] - y) ** 2).mean()
+    # the batch exercises every branch: clipped noise, a clipped action, either critic the
+    # minimum, a terminal sample
+    assert ((POLICY_NOISE * nu).abs() > NOISE_CLIP).any() and (eps.abs() < NOISE_CLIP).any()
+    assert ((raw > HIGH) | (raw < LOW)).any()
+    assert (tq[0] < tq[1]).any() and (tq[1] < tq[0]).any()
+    torch.testing.assert_close(meta["target_value"], y, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(meta["pred_value"], torch.stack(cur), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    # the target is a constant: the gradient reaches the critics only, never the targets
+    got.backward()
+    assert all(p.grad is None for p in loss.actor_network_params.values(True, True))
+    assert all(p.grad is not None and p.grad.abs().sum() > 0
+               for p in leaves(loss.qvalue_network_params))
+
+
+# ------------------------------------------------------------------ Eq. 24-25 and Eq. 4
+def expected_actor_loss(loss, norm, td, lam, actor=None):
+    """-J_a: mean_b [ -(Q_1 + Q_2)(s, pi(s||g), g) / 2 + lam ||pi(s||g) - pi(s~||g)||_2 ],
+    critics detached; the actor parameters are the loss's own tensors (gradients flow), or
+    ``actor``."""
+    actor = loss.actor_network_params if actor is None else actor
+    s, g, s_t = td["observation"], td["desired_goal"], td["observation_perturbed"]
+    a = pi(actor, norm, s, g)
+    a_t = pi(actor, norm, s_t, g)
+    f = ((a - a_t) ** 2).sum(-1).sqrt()                                           # Eq. 4
+    critics = loss.qvalue_network_params.detach()
+    q_mean = (q(critics, 0, norm, s, g, a) + q(critics, 1, norm, s, g, a)) / 2     # Eq. 24
+    return (-q_mean + lam * f).mean(), f, q_mean
+
+
+def test_actor_loss_is_the_twin_mean_plus_lambda_f_with_detached_critics():
+    loss, norm = make_loss(lambda_init=0.7)
+    td = hand_batch()
+    got, meta = loss.actor_loss(td.clone())
+    expected, f, q_mean = expected_actor_loss(loss, norm, td, 0.7)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(meta["f"], f.detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(meta["state_action_value_actor"].mean(0), q_mean.detach(),
+                               rtol=1e-5, atol=1e-6)
+    # the two critics really differ here, and f matters: Q_1 alone or lambda = 0 is far off
+    q1 = q(loss.qvalue_network_params, 0, norm, td["observation"], td["desired_goal"],
+           pi(loss.actor_network_params, norm, td["observation"], td["desired_goal"]))
+    assert (q1 - q_mean).abs().mean() > 1e-2 and float(0.7 * f.mean()) > 1e-2
+    # the gradient reaches the actor through both actions, and nothing else
+    actor = leaves(loss.actor_network_params)
+    grads = torch.autograd.grad(got, actor + leaves(loss.qvalue_network_params) +
+                                [loss.log_lambda], allow_unused=True)
+    want = torch.autograd.grad(expected, actor)
+    for g_got, g_want in zip(grads, want):
+        torch.testing.assert_close(g_got, g_want, rtol=1e-4, atol=1e-6)
+    assert all(gr is None for gr in grads[len(actor):])
+
+
+def test_forward_reports_the_same_terms_and_the_batch_f():
+    loss, norm = make_loss(lambda_init=0.7)
+    td = hand_batch()
+    torch.manual_seed(3)
+    out = loss(td.clone())
+    expected, f, _ = expected_actor_loss(loss, norm, td, 0.7)
+    torch.testing.assert_close(out["loss_actor"], expected.detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["f_mean"], f.mean().detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["loss_lambda"],
+                               (math.log(0.7) * (BETA - f.mean())).detach(), rtol=1e-5,
+                               atol=1e-6)
+    assert float(out["lambda"]) == pytest.approx(0.7)
+
+
+def test_policy_divergence_is_eq4_on_a_linear_policy():
+    """f = ||pi(s||g) - pi(s~||g)||_2 with pi(s||g) = W s + V g: f = ||W (s~ - s)||_2."""
+    W = torch.tensor([[1.0, 0.0, 2.0, 0.0], [0.0, -1.0, 0.0, 3.0]])
+    V = torch.tensor([[0.5, 0.5, 0.5], [1.0, -1.0, 0.0]])
+    policy = TensorDictModule(lambda s, g: s @ W.T + g @ V.T,
+                              in_keys=["observation", "desired_goal"], out_keys=["action"])
+    td = TensorDict(observation=torch.tensor([[1.0, 2.0, 3.0, 4.0], [0.0, 0.0, 0.0, 0.0]]),
+                    desired_goal=torch.tensor([[1.0, 1.0, 1.0], [2.0, 0.0, -1.0]]),
+                    batch_size=[2])
+    shift = torch.tensor([[0.1, 0.0, 0.0, 0.0], [0.0, 0.2, 0.1, 0.1]])
+    # row 0: W shift = (0.1, 0) -> 0.1; row 1: W shift = (0.2, -0.2 + 0.3) -> sqrt(0.05)
+    f = PolicyDivergence(policy)(td, {"observation": td["observation"] + shift})
+    torch.testing.assert_close(f, torch.tensor([0.1, math.sqrt(0.05)]))
+
+
+# ------------------------------------------------------------------ Eq. 26
+def test_dual_step_has_the_sign_and_size_of_eq26():
+    """loss_lambda = log_lambda (beta - mean f), f detached: one SGD step of rate eta moves
+    log_lambda by eta (mean f - beta): up when f exceeds beta, down otherwise."""
+    loss, _ = make_loss(lambda_init=2.0)
+    opt = torch.optim.SGD([loss.log_lambda], lr=0.5)
+    for f, change in (([0.3, 0.5], 0.5 * (0.4 - BETA)), ([0.02, 0.04], 0.5 * (0.03 - BETA))):
+        before = float(loss.log_lambda)
+        f = torch.tensor(f, requires_grad=True)
+        value, meta = loss.lambda_loss_from_f(f)
+        assert float(value) == pytest.approx(before * (BETA - float(f.mean())))
+        assert float(meta["f_mean"]) == pytest.approx(float(f.mean()))
+        opt.zero_grad()
+        value.backward()
+        assert f.grad is None                                       # f is detached
+        opt.step()
+        assert float(loss.log_lambda) == pytest.approx(before + change, abs=1e-6)
+    assert float(loss.lambda_) == pytest.approx(2.0 * math.exp(0.15 - 0.035), rel=1e-5)
+
+
+def test_lambda_is_clamped_to_its_bounds():
+    loss, _ = make_loss(lambda_init=1.0, lambda_min=0.01, lambda_max=5.0)
+    with torch.no_grad():
+        loss.log_lambda.fill_(50.0)
+    assert float(loss.lambda_) == pytest.approx(5.0)
+    assert float(loss.log_lambda) == pytest.approx(math.log(5.0))      # clamped in place
+    with torch.no_grad():
+        loss.log_lambda.fill_(-50.0)
+    assert float(loss.lambda_) == pytest.approx(0.01)
+    with torch.no_grad():
+        loss.log_lambda.fill_(math.log(0.3))
+    assert float(loss.lambda_) == pytest.approx(0.3)                   # inside: unchanged
+
+
+def test_stepper_does_critic_then_actor_then_dual_with_the_actor_steps_f():
+    """Algorithm 2 with plain SGD: step 1 moves only the critics; step 2 moves the critics,
+    then the actor by -lr grad(-J_a) at lambda before the dual step, then log_lambda by
+    lr (mean f - beta) with f of the actor before its step."""
+    loss, norm = make_loss(lambda_init=0.5)
+    lr = {"actor": 0.05, "critic": 0.05, "lambda": 0.5}
+    stepper = RGCACOptimizationStepper(
+        torch.optim.SGD(leaves(loss.actor_network_params), lr=lr["actor"]),
+        torch.optim.SGD(leaves(loss.qvalue_network_params), lr=lr["critic"]),
+        torch.optim.SGD([loss.log_lambda], lr=lr["lambda"]), policy_update_delay=2)
+
+    class _Trainer:
+        loss_module, clip_norm, clip_grad_norm, replay_buffer = loss, None, True, None
+
+        @staticmethod
+        def compute_loss(td, method):
+            return getattr(loss, method)(td)
+    td = hand_batch()
+    td["observation_perturbed"] = td["observation"] + 5 * (td["observation_perturbed"] -
+                                                           td["observation"])
+    actor0 = [p.detach().clone() for p in leaves(loss.actor_network_params)]
+    stepper.step(_Trainer, td.clone())
+    assert all(torch.equal(p, p0) for p, p0 in zip(leaves(loss.actor_network_params), actor0))
+    assert float(loss.lambda_) == pytest.approx(0.5)
+
+    keys = [k for k, p in loss.actor_network_params.items(True, True) if p.requires_grad]
+    before = loss.actor_network_params.detach().clone()
+    for k in keys:
+        before[k].requires_grad_(True)
+    out = stepper.step(_Trainer, td.clone())
+    # the actor step reads the critics after this step's critic update (they stay put since)
+    expected, f, _ = expected_actor_loss(loss, norm, td, 0.5, actor=before)
+    grads = torch.autograd.grad(expected, [before[k] for k in keys])
+    for k, grad in zip(keys, grads):
+        torch.testing.assert_close(loss.actor_network_params[k].detach(),
+                                   before[k].detach() - lr["actor"] * grad, rtol=1e-5,
+                                   atol=1e-6, msg=str(k))
+    f_mean = float(f.mean())
+    assert f_mean > BETA                                                   # lambda must rise
+    assert float(loss.log_lambda) == pytest.approx(math.log(0.5) + lr["lambda"] *
+                                                   (f_mean - BETA), abs=1e-6)
+    assert float(out["f_mean"]) == pytest.approx(f_mean, rel=1e-5)
+
+
+# ------------------------------------------------------------------ Eq. 2 budgets
+DM, DA = 0.2, 0.05
+
+
+def test_budgets_are_one_l1_ball_per_part():
+    """||Delta^m - 1||_1 <= delta^m and ||Delta^a||_1 <= delta^a, on their own blocks of the
+    flat deviation [Delta^m - 1, Delta^a]; s~ = Delta^m s + Delta^a."""
+    P = PerturbationSet(delta_m=DM, delta_a=DA)
+    delta = torch.tensor([
+        [0.1, -0.1, 0.0, 0.02, 0.0, -0.03],     # |m| = 0.2, |a| = 0.05: on both boundaries
+        [0.1, -0.1, 0.01, 0.0, 0.0, 0.0],       # |m| = 0.21 > delta^m
+        [0.0, 0.0, 0.0, 0.03, 0.03, 0.0],       # |a| = 0.06 > delta^a
+        [0.0, 0.0, 0.0, 0.1, 0.0, 0.0],         # |a| = 0.1: inside delta^m, outside delta^a
+        [0.0, 0.04, 0.0, 0.0, 0.0, 0.0],        # |m| = 0.04: inside both
+    ])
+    assert P.is_feasible(delta, (3,)).tolist() == [True, False, False, False, True]
+    torch.testing.assert_close(P.norms(delta, (3,)), torch.tensor(
+        [[0.2, 0.05], [0.21, 0.0], [0.0, 0.06], [0.0, 0.1], [0.04, 0.0]]))
+    s = torch.tensor([[1.0, -2.0, 3.0]]).expand(5, 3)
+    s_t = P.apply({"observation": s}, delta, (3,))["observation"]
+    torch.testing.assert_close(s_t[0], torch.tensor([1.1 + 0.02, -1.8, 3.0 - 0.03]))
+    torch.testing.assert_close(s_t[3], torch.tensor([1.1, -2.0, 3.0]))
+    torch.testing.assert_close(s_t[4], torch.tensor([1.0, -2.08, 3.0]))
+    # projection, by hand: m = (0.3, 0.1, 0) onto radius 0.2 -> theta 0.1 -> (0.2, 0, 0);
+    # a = (0.04, -0.04, 0) onto 0.05 -> theta 0.015 -> (0.025, -0.025, 0)
+    proj = P.project(torch.tensor([[0.3, 0.1, 0.0, 0.04, -0.04, 0.0]]), (3,))
+    torch.testing.assert_close(proj, torch.tensor([[0.2, 0.0, 0.0, 0.025, -0.025, 0.0]]))
+
+
+@pytest.mark.parametrize("name", ["whitebox", "blackbox", "mixed", "vertex", "random"])
+def test_every_attack_spends_at_most_each_budget_on_its_own_block(name):
+    """Norms and s~ recomputed here from the attack's Delta: the m-block within delta^m, the
+    a-block within delta^a (distinct budgets, so swapping them shows), s~ = (1 + dm) s + da."""
+    W = torch.randn(2, OBS + GOAL, generator=torch.Generator().manual_seed(4))
+    policy = TensorDictModule(lambda s, g: torch.tanh(torch.cat([s, g], -1) @ W.T),
+                              in_keys=["observation", "desired_goal"], out_keys=["action"])
+    kw = dict(omega=0.5, draw="sample", whitebox={"steps": 2},
+              blackbox={"iterations": 3, "n_candidates": 8}) if name == "mixed" else \
+        dict(iterations=3, n_candidates=8) if name == "blackbox" else \
+        dict(steps=2) if name == "whitebox" else {}
+    attack = make_attack(name, policy, seed=0, delta_m=DM, delta_a=DA, **kw)
+    td = hand_batch().select("observation", "desired_goal")
+    td["observation"] = td["observation"] * 3
+    s_t = attack.perturb(td)["observation"]
+    d = attack.last_delta
+    m, a = d[:, :OBS], d[:, OBS:]
+    assert (m.abs().sum(-1) <= DM * (1 + 1e-5)).all() and (a.abs().sum(-1) <= DA * (1 + 1e-5)).all()
+    assert (m.abs().sum(-1) > DA * 1.5).any()          # it uses the larger budget where it has it
+    torch.testing.assert_close(s_t, (1 + m) * td["observation"] + a)
