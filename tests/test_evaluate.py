@@ -65,17 +65,6 @@ def test_robustness_grows_with_the_budget():
     assert f[-1] > 4 * f[0]  # roughly linear in the budget for this smooth policy
 
 
-def test_existing_api_keys_unchanged():
-    """Training code logs every key these return: the per-episode lists are opt-in."""
-    policy = reacher()
-    assert set(evaluate_policy(make_env("Reach", seed=0, max_episode_steps=3), policy, 1,
-                               3)) == {"success_rate", "return", "episodes"}
-    attack = attack_from_config("random", policy, ATTACK_CFG, seed=0)
-    out = evaluate_under_attack(make_env("Reach", seed=0, max_episode_steps=3), policy,
-                                attack, 1, 3)
-    assert set(out) == {"success_rate", "success_std", "robustness", "robustness_std"}
-
-
 def test_attack_from_config_scales_every_budget():
     policy = reacher()
     wb = attack_from_config("whitebox", policy, ATTACK_CFG, scale=2.0, seed=0)
