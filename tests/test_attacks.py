@@ -206,7 +206,6 @@ def test_zero_budget_is_identity(name):
 
 
 # --------------------------------------------------------------------------- strength
-@pytest.mark.slow
 def test_whitebox_beats_uniform_random(reach):
     _, actor, _, _, states = reach
     wb = WhiteBoxAttack(actor, 0.05, 0.01, seed=0)

@@ -170,13 +170,24 @@ def test_adversarial_batch_lowers_q_and_repeats_with_its_seed(rddpg):
 
 
 def test_attack_reads_the_current_ddpg_critic(rddpg):
-    """The attack holds the modules given to DDPGLoss: they share the loss's parameters."""
-    _, critic, loss, _ = rddpg
-    td = batch(4).set("action", torch.zeros(4, 3))
-    q0 = critic(td.clone())["state_action_value"]
-    with torch.no_grad():
-        loss.value_network_params["module", "mlp", "4", "bias"].add_(1.0)
-    torch.testing.assert_close(critic(td.clone())["state_action_value"], q0 + 1.0)
+    """The attack holds the modules given to DDPGLoss, which share the loss's parameters: after
+    a change of the loss's critic it perturbs as an attack built on the changed critic does,
+    not as one built on the critic before the change."""
+    import copy
+
+    actor, critic, loss, attack = rddpg
+    td = batch(16)
+    before = copy.deepcopy(critic)
+    with torch.no_grad():                 # flip the sign of Q: the attack must turn around
+        loss.value_network_params["module", "mlp", "4", "weight"].neg_()
+        loss.value_network_params["module", "mlp", "4", "bias"].neg_()
+    got = attack.perturb(td)["observation"]
+
+    def built_on(net):
+        return make_attack("critic", actor, critic=net, seed=0, delta_m=0.05, delta_a=0.05,
+                           steps=3).perturb(td)["observation"]
+    torch.testing.assert_close(got, built_on(copy.deepcopy(critic)))
+    assert (got - built_on(before)).abs().max() > 1e-3
     assert "target_actor_network_params" in dict(loss.named_children())
 
 

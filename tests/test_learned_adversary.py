@@ -202,7 +202,10 @@ def test_adversary_recipe_trains_and_its_policy_attacks(tmp_path):
     assert adv.is_file()
     result = evaluate_checkpoint(victim, attack=f"learned:{adv}", episodes=2, seed=5)
     row = result["attacked"][0]
-    assert row["episodes"] == 2 and 0 <= row["success_rate"] <= 1 and row["robustness"] > 0
+    assert row["episodes"] == 2 and len(row["successes"]) == 2
+    assert row["success_rate"] == pytest.approx(sum(row["successes"]) / 2)
+    assert row["robustness"] == pytest.approx(sum(row["robustness_per_episode"]) / 2)
+    assert all(f > 0 for f in row["robustness_per_episode"])   # every episode was attacked
     from rgcrl_trl.attacks.learned import load_adversary
     adversary, cfg = load_adversary(adv)
     actor, _, _ = load_policy(victim)
@@ -240,6 +243,7 @@ def test_adversary_recipe_refuses_an_unknown_reward_or_map(tmp_path):
                                       f"logger.out_dir={tmp_path}"])
 
 
+@pytest.mark.slow
 def test_a_sharpened_adversary_is_tested_with_its_own_map(tmp_path):
     """The map is part of the adversary: learned:<path> reads it from the checkpoint's config
     (a released adversary of before the field used "project")."""
@@ -264,6 +268,7 @@ def test_a_sharpened_adversary_is_tested_with_its_own_map(tmp_path):
                                torch.full((4, 2), 0.0015))
 
 
+@pytest.mark.slow
 def test_a_director_adversary_trains_and_attacks_at_the_vertices(tmp_path):
     """A tiny director (PA-AD) adversary run with the divergence reward: learned:<path>
     reads the map, outputs the victim's action size, and every Delta is a vertex of both

@@ -6,8 +6,11 @@ from pathlib import Path
 
 import pytest
 import torch
+from omegaconf import OmegaConf
 
-from rgcrl_trl.evaluate import load_policy
+from rgcrl_trl.envs import make_env
+from rgcrl_trl.evaluate import evaluate_policy, load_policy
+from rgcrl_trl.pipeline import attacked_eval, eval_seed
 from rgcrl_trl.training import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,6 +32,24 @@ def load_recipe(name):
     return load_module(ROOT / "recipes" / f"{name}.py")
 
 
+def assert_final_is_what_the_policy_scores(run, policy=None):
+    """summary.json's final figures are those ``policy`` (default: the one saved in
+    checkpoint.pt) scores on the run's test episodes: clean, and under the run's attack."""
+    summary = json.loads((Path(run) / "summary.json").read_text())
+    cfg = OmegaConf.create(summary["config"])
+    if policy is None:
+        policy, _, _ = load_policy(Path(run) / "checkpoint.pt")
+    env = make_env(cfg.env.task, seed=eval_seed(cfg), max_episode_steps=cfg.env.episode_steps)
+    n, final = cfg.eval.final_episodes, summary["final"]
+    clean = evaluate_policy(env, policy, n, cfg.env.episode_steps)
+    assert (final["success_rate"], final["return"]) == (clean["success_rate"], clean["return"])
+    if cfg.eval.attacked:
+        attacked = attacked_eval(cfg, env, cfg.attack)["eval_attacked"](policy, n)
+        assert {k: final[f"eval_attacked/{k}"] for k in attacked} == attacked
+        assert attacked["robustness"] > 0                 # the attack moved the policy
+    return summary
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("recipe", ["td3_her", "rgcrl", "rddpg_her"])
 def test_recipe_runs_and_writes_artifacts(recipe, tmp_path):
@@ -38,7 +59,7 @@ def test_recipe_runs_and_writes_artifacts(recipe, tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["env_steps"] == 2 * 2 * 50
     assert [row["epoch"] for row in summary["curve"]] == [1, 2]
-    assert 0.0 <= summary["final"]["success_rate"] <= 1.0
+    assert_final_is_what_the_policy_scores(run)
     assert summary["counters"]["optim_steps"] == 4 * 3
     assert list((run / "wandb").glob("offline-run-*/run-*.wandb")), "no offline wandb run"
     ckpt = load_checkpoint(run / "checkpoint.pt")
@@ -80,7 +101,7 @@ def test_sac_recipe_runs_and_its_stochastic_actor_reloads(tmp_path):
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert [row["epoch"] for row in summary["curve"]] == [1, 2]
     assert summary["counters"]["optim_steps"] == 4 * 3
-    assert 0.0 <= summary["final"]["eval_attacked/success_rate"] <= 1.0
+    assert_final_is_what_the_policy_scores(tmp_path / "run", evaluation.policy)
     assert 0.0 < summary["curve"][-1]["train/alpha"] < 1.0  # the temperature is tuned
     ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     assert ckpt["normalizer"]["obs.count"] == 200

@@ -60,6 +60,7 @@ def test_the_adversaries_commands_are_valid_adversary_configs(tmp_path):
     assert adversaries.SET.match("x2_fear") is None
 
 
+@pytest.mark.slow
 def test_breakdown_pools_each_multiple_over_seeds_and_draws_the_figure(tmp_path):
     """sota-check/breakdown.py: per (method, multiple) the episodes of every seed are pooled,
     multiples stay apart, and the figure is written; bad multiples are refused by name."""
@@ -108,6 +109,7 @@ def test_breakdown_reads_another_policy_folder_and_refuses_a_missing_one(tmp_pat
     assert "nope" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_goal_shift_measures_f_on_the_same_states_under_three_goals():
     """sota-check/goal_shift.py: one episode of a released policy, f on its 50 states with
     the desired, a future-achieved and the final achieved goal; the last two coincide at the

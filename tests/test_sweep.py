@@ -111,6 +111,7 @@ def test_pooled_std_is_over_seeds_times_episodes(tmp_path):
         assert std == pytest.approx(math.sqrt(p * (1 - p)), abs=1.5e-3)
 
 
+@pytest.mark.slow
 def test_rerun_skips_finished_runs(tmp_path, monkeypatch):
     settings = EvalSettings(episodes=2, budget_scales=(0.0, 1.0))
     runs = [Run(m, "Reach", s, tmp_path) for m in ("td3_her", "rgcrl") for s in (0, 1)]
@@ -524,6 +525,7 @@ def test_a_training_stopped_by_a_signal_is_reported_as_resumable_not_failed(
     assert "failed steps (see their logs): {'td3_her_Reach_s1.train': 1" in captured.err
 
 
+@pytest.mark.slow
 def test_records_keep_finished_runs_through_a_machine_replacement(tmp_path, capsys):
     """``--records``: finished runs keep their summary and eval JSON in DIR; with the run
     directories gone they are reported from there (the same pooled rows), never trained
@@ -582,6 +584,7 @@ def test_records_keep_finished_runs_through_a_machine_replacement(tmp_path, caps
     assert "| td3_her_Reach_s0 | evaluated |" in text
 
 
+@pytest.mark.slow
 def test_policies_evaluates_released_files_and_trains_nothing(tmp_path, monkeypatch, capsys):
     """``--policies DIR``: each DIR/<task>/<method>_s<seed>.pt is evaluated (the eval
     command names the file, never a run checkpoint), a missing file is skipped with a note,
