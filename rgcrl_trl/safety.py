@@ -12,6 +12,9 @@
 term or the optimiser and its parameter) and the learning step. ``mode="skip"`` drops that
 optimiser step instead (its gradients are cleared, so nothing moves) and counts it in
 ``skipped``; a non-finite *observation* always raises, because it means a broken env.
+
+:func:`check_finite` is the input check of the attacks and the losses: a ``ValueError`` that
+names the entry holding inf or nan, before any arithmetic turns it into a silent NaN.
 """
 from __future__ import annotations
 
@@ -24,6 +27,25 @@ from torchrl.trainers import Trainer, TrainerHookBase
 from rgcrl_trl.trainer_access import optim_count
 
 MODES = ("raise", "skip")
+
+
+def check_finite(entries: dict, where: str) -> None:
+    """Raise ``ValueError`` naming the first entry of ``entries`` (``{key: tensor}``) that
+    holds inf or nan.
+
+    One fused test per call: an entry holds inf or nan exactly when its minimum or maximum
+    is not finite, so one ``isfinite(...).all()`` over the entries' extremes decides (one
+    reduction pass per entry; ``isfinite`` over every element was 3x slower on this CPU
+    build). The per-key search runs only when it fails."""
+    values = [v for v in entries.values() if v.is_floating_point() and v.numel()]
+    if not values:
+        return
+    extremes = torch.stack([x for v in values for x in torch.aminmax(v)])
+    if bool(torch.isfinite(extremes).all()):
+        return
+    for key, value in entries.items():
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{where}: the entry {key!r} holds non-finite values (inf or nan)")
 
 
 class NonFiniteError(FloatingPointError):

@@ -302,15 +302,15 @@ def test_every_recipe_resumes_exactly(recipe, tmp_path):
 @pytest.mark.parametrize("recipe", ["rgcrl", "td3_her"])
 def test_recipe_stops_on_a_nan_reward_before_any_parameter_moves(recipe, tmp_path, monkeypatch):
     """A NaN reinjected through the HER reward reaches the critic loss: the run stops at
-    learning step 1 naming the loss term, before any optimiser step, and writes no
+    learning step 1 naming the batch entry, before any optimiser step, and writes no
     artifacts."""
     import rgcrl_trl.envs as envs
 
     forward = envs.GoalReward.forward
     monkeypatch.setattr(envs.GoalReward, "forward",
                         lambda self, *a, **k: forward(self, *a, **k) * float("nan"))
-    with pytest.raises(NonFiniteError, match=r"^non-finite value_loss\(\)=\[nan\] from "
-                                             r"\w+Loss at learning step 1 \(env step 50\)$"):
+    with pytest.raises(ValueError, match=r"^\w+Loss\.value_loss: the entry \('next', 'reward'\) "
+                                         r"holds non-finite values \(inf or nan\)$"):
         load_recipe(recipe).main([*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}",
                                    "logger.exp_name=run"])
     assert not (tmp_path / "run" / "checkpoint.pt").exists()

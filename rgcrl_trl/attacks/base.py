@@ -18,6 +18,8 @@ Randomness comes from one ``torch.Generator`` per attack (``generator=`` or ``se
 either, the generator is seeded once from torch's global RNG at construction, so
 ``torch.manual_seed`` makes a script repeat).
 
+Every input entry must be finite: inf or nan raises ``ValueError`` naming the key.
+
 What this does not do: it does not perturb the goal or the action, and it does not keep
 gradients w.r.t. the data (the output is detached).
 """
@@ -31,6 +33,8 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.envs.utils import ExplorationType
+
+from rgcrl_trl.safety import check_finite
 
 from .objective import PolicyDivergence
 from .perturbation import PerturbationSet
@@ -184,6 +188,7 @@ class Attack(TensorDictModuleBase):
                                  f"the attack must have leading shape {tuple(lead)} and one "
                                  f"feature dimension")
             data[key] = value.reshape(n, value.shape[-1])
+        check_finite(data, type(self).__name__)
         flat = TensorDict(data, batch_size=[n], device=first.device)
         dims = tuple(int(tensordict.get(k).shape[-1]) for k in self.obs_keys)
         return flat, lead, dims

@@ -54,12 +54,16 @@ def project_l1_ball(x: torch.Tensor, radius: float | torch.Tensor) -> torch.Tens
 
     Batched: ``x`` has shape ``(*batch, d)``; ``radius`` is a float or a tensor broadcastable
     to ``batch``. Points already inside are returned unchanged; ``radius == 0`` gives zeros.
+    A non-finite ``x`` or ``radius`` raises ``ValueError``.
     The one L1 projection of the package (the attacks' final projections, the black-box's
     local candidates): ``w_i = sign(x_i) max(|x_i| - theta, 0)`` with ``theta`` found by
     Michelot's (1986) fixed point (:func:`_project_outside`).
     """
     if x.shape[-1] == 0:
         return x.clone()
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError("project_l1_ball: x holds non-finite values (inf or nan); the "
+                         "projection of such a point is undefined")
     radius = torch.as_tensor(radius, dtype=x.dtype, device=x.device)
     if not torch.isfinite(radius).all() or (radius < 0).any():
         raise ValueError(f"radius must be finite and >= 0, got {radius}")

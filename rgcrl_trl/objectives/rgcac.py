@@ -56,6 +56,7 @@ from torch import nn
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from rgcrl_trl.attacks.objective import action_divergence
+from rgcrl_trl.safety import check_finite
 from rgcrl_trl.steppers import clip_gradients
 
 from .td3 import GoalConditionedTD3Loss
@@ -158,9 +159,15 @@ class RGCACLoss(GoalConditionedTD3Loss):
         return ~relabelled.reshape(tensordict.shape)
 
     def _inputs(self, tensordict: TensorDictBase):
-        """Normalised ``(s, s~, g)`` of the batch."""
-        obs, goal = self.normalize(tensordict.get(self.obs_key), tensordict.get(self.goal_key))
-        obs_perturbed, _ = self.normalize(self._perturbed(tensordict), tensordict.get(self.goal_key))
+        """Normalised ``(s, s~, g)`` of the batch (``ValueError`` naming an entry that holds
+        inf or nan)."""
+        raw = {self.obs_key: tensordict.get(self.obs_key),
+               self.tensor_keys.perturbed_observation: self._perturbed(tensordict),
+               self.goal_key: tensordict.get(self.goal_key)}
+        check_finite(raw, type(self).__name__)
+        obs, goal = self.normalize(raw[self.obs_key], raw[self.goal_key])
+        obs_perturbed, _ = self.normalize(raw[self.tensor_keys.perturbed_observation],
+                                          raw[self.goal_key])
         return obs, obs_perturbed, goal
 
     def policy_divergence(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:

@@ -38,6 +38,7 @@ from torchrl.objectives.value import TD0Estimator
 
 from rgcrl_trl.models import (GoalConditionedActorNet, GoalConditionedCriticNet, actor_head,
                               critic_input, mlp_apply, mlp_weights)
+from rgcrl_trl.safety import check_finite
 
 from .action_penalty import action_l2_penalty, check_action_l2
 
@@ -162,10 +163,15 @@ class GoalConditionedTD3Loss(TD3Loss):
 
     # ------------------------------------------------------------------ losses
     def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        """Eq. 14-17: the clipped double-Q critic loss (TD(0) target with policy smoothing)."""
+        """Eq. 14-17: the clipped double-Q critic loss (TD(0) target with policy smoothing).
+
+        Raises ``ValueError`` naming the entry if an input holds inf or nan."""
+        keys = self.tensor_keys
+        check_finite({k: tensordict.get(k) for k in (
+            self.obs_key, self.goal_key, keys.action, next_key(self.obs_key),
+            next_key(self.goal_key), next_key(keys.reward))}, f"{type(self).__name__}.value_loss")
         if not isinstance(self.value_estimator, TD0Estimator):
             return super().value_loss(tensordict)
-        keys = self.tensor_keys
         action = tensordict.get(keys.action)
         noise = (torch.randn_like(action) * self.policy_noise).clamp(
             -self.noise_clip, self.noise_clip)                                   # Eq. 16's nu
@@ -193,7 +199,10 @@ class GoalConditionedTD3Loss(TD3Loss):
 
         Only the first critic is evaluated (the only one the gradient depends on; TorchRL's
         evaluates all of them), so ``state_action_value_actor`` is ``[1, B]``."""
-        obs, goal = self.normalize(tensordict.get(self.obs_key), tensordict.get(self.goal_key))
+        raw = {self.obs_key: tensordict.get(self.obs_key),
+               self.goal_key: tensordict.get(self.goal_key)}
+        check_finite(raw, f"{type(self).__name__}.actor_loss")
+        obs, goal = self.normalize(raw[self.obs_key], raw[self.goal_key])
         action = self.policy(obs, goal)
         q1 = self.q_values(obs, goal, action, detach=True, index=0)
         return self._reduce(-q1 + self.action_penalty(action), tensordict), {"state_action_value_actor": q1.detach()[None]}
