@@ -52,6 +52,7 @@ def test_scale_zero_replays_the_clean_episodes():
     assert zero["success_rate"] == pytest.approx(clean["success_rate"])
 
 
+@pytest.mark.slow
 def test_robustness_grows_with_the_budget():
     """The white-box attack's f (Eq. 4) rises with the budget multiple (same episodes)."""
     policy = reacher()
@@ -153,6 +154,7 @@ def test_cli_rejects_bad_arguments(checkpoint, args, msg, capsys):
     assert re.search(msg, err), err
 
 
+@pytest.mark.slow
 def test_cli_missing_or_old_checkpoint_is_a_clear_error(checkpoint, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([str(tmp_path / "missing.pt"), "--attack", "mixed"])

@@ -124,7 +124,7 @@ def test_the_replay_buffer_gives_the_adversary_its_own_reward(kind):
 
     mod = recipe("adversary")
     cfg = load_config(mod.CONFIG, ["env.task=Reach", f"adversary.reward={kind}",
-                                   "replay.batch_size=64"])
+                                   "replay.batch_size=64", "env.episode_steps=10"])
     torch.manual_seed(0)
     victim, _, _ = make_actor_critic(make_env("Reach", seed=0))
     env, _, reward_fn = mod.make_adversary_envs(cfg, victim)
