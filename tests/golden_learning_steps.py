@@ -1,9 +1,12 @@
 """Golden learning steps: the losses and weights of 6 same-seed TD3 and RGCAC learning steps.
 
-``python tests/golden_learning_steps.py`` wrote ``tests/data/golden_learning_steps.json`` at
-commit b556c9a (2026-12-16), before the losses became the code that trains (the fused
-steppers of that commit computed them); ``tests/test_golden_steps.py`` checks that today's
-losses give the same numbers. Rerun it only on purpose: it overwrites the reference.
+``python tests/golden_learning_steps.py`` runs :func:`build` (the project's losses and
+steppers, as the recipes use them) for 6 learning steps of each method on synthetic batches
+and writes their per-step outputs and final weight sums to
+``tests/data/golden_learning_steps.json``; ``tests/test_losses.py`` checks that the code
+still gives these numbers. A change that moves them is a change of what training computes:
+rerun the generator only on purpose, after the equation tests (``tests/test_equations.py``)
+show the new numbers are right.
 """
 from __future__ import annotations
 
@@ -75,36 +78,40 @@ def record(build) -> dict:
     return out
 
 
-def build_b556c9a(env, method):
-    """The code of commit b556c9a: TD3Loss + FusedTD3OptimizationStepper, RGCACLoss +
-    RGCACOptimizationStepper (lambda stepped by the stepper)."""
-    from torchrl.objectives import SoftUpdate, TD3Loss
+def build(env, method, *, td3_loss=None, wrap=None):
+    """``(loss, step_fn, target)``: the networks, loss, optimisers and stepper of ``method``
+    (``"td3"`` or ``"rgcac"``); ``td3_loss`` replaces the TD3 loss class, ``wrap`` wraps
+    the networks (tests/test_losses.py)."""
+    from torchrl.objectives import SoftUpdate
+    from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
     from rgcrl_trl.models import make_actor_critic
-    from rgcrl_trl.objectives.fused import FusedTD3OptimizationStepper
     from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
+    from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
     from rgcrl_trl.pipeline import trainable
 
     torch.manual_seed(0)
     actor, critic, normalizer = make_actor_critic(env)
     normalizer.update(batch(env, 100, n=500))
+    if wrap is not None:
+        actor, critic = wrap(actor), wrap(critic)
     kw = dict(action_spec=env.full_action_spec["action"], num_qvalue_nets=2, policy_noise=0.2,
               noise_clip=0.5)
-    loss = (TD3Loss(actor, critic, loss_function="l2", **kw) if method == "td3"
-            else RGCACLoss(actor, critic, beta=0.01, **kw))
+    loss = ((td3_loss or GoalConditionedTD3Loss)(actor, critic, loss_function="l2", **kw)
+            if method == "td3" else RGCACLoss(actor, critic, beta=0.01, **kw))
     loss.make_value_estimator(gamma=0.98)
     oa = torch.optim.Adam(trainable(loss.actor_network_params), lr=1e-3)
     oc = torch.optim.Adam(trainable(loss.qvalue_network_params), lr=1e-3)
     if method == "td3":
-        stepper = FusedTD3OptimizationStepper(oa, oc, policy_update_delay=2, fused=True)
+        stepper = TD3OptimizationStepper(oa, oc, policy_update_delay=2)
     else:
         stepper = RGCACOptimizationStepper(oa, oc, torch.optim.Adam([loss.log_lambda], lr=1e-2),
-                                           policy_update_delay=2, fused=True)
+                                           policy_update_delay=2)
     trainer = StubTrainer(loss)
     return loss, lambda td: stepper.step(trainer, td), SoftUpdate(loss, tau=0.05)
 
 
 if __name__ == "__main__":
-    GOLDEN.write_text(json.dumps({"commit": "b556c9a", "task": TASK, "batch": B,
-                                  "steps": STEPS, **record(build_b556c9a)}, indent=1) + "\n")
+    GOLDEN.write_text(json.dumps({"task": TASK, "batch": B, "steps": STEPS, **record(build)},
+                                 indent=1) + "\n")
     print(f"wrote {GOLDEN}")

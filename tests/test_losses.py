@@ -1,5 +1,6 @@
-"""The losses that train: GoalConditionedTD3Loss is TorchRL's TD3Loss, and both losses give
-the numbers of the code they replaced (tests/data/golden_learning_steps.json, b556c9a)."""
+"""The losses that train: GoalConditionedTD3Loss is TorchRL's TD3Loss, both losses still give
+the recorded numbers of 6 learning steps (tests/data/golden_learning_steps.json, written by
+tests/golden_learning_steps.py), and an older checkpoint loads and acts as it did."""
 import json
 
 import pytest
@@ -10,7 +11,7 @@ from torch import nn
 from torchrl.objectives import SoftUpdate, TD3Loss
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
-from golden_learning_steps import GOLDEN, STEPS, TASK, StubTrainer, batch, record, summary
+from golden_learning_steps import GOLDEN, STEPS, StubTrainer, TASK, batch, build, record
 from rgcrl_trl.envs import make_env
 from rgcrl_trl.models import make_actor_critic
 from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
@@ -23,34 +24,11 @@ def env():
     return make_env(TASK, seed=0)
 
 
-def build(env, method, *, td3_loss=GoalConditionedTD3Loss, wrap=None):
-    """Today's code, built as tests/golden_learning_steps.py built b556c9a's."""
-    torch.manual_seed(0)
-    actor, critic, normalizer = make_actor_critic(env)
-    normalizer.update(batch(env, 100, n=500))
-    if wrap is not None:
-        actor, critic = wrap(actor), wrap(critic)
-    kw = dict(action_spec=env.full_action_spec["action"], num_qvalue_nets=2, policy_noise=0.2,
-              noise_clip=0.5)
-    loss = (td3_loss(actor, critic, loss_function="l2", **kw) if method == "td3"
-            else RGCACLoss(actor, critic, beta=0.01, **kw))
-    loss.make_value_estimator(gamma=0.98)
-    oa = torch.optim.Adam(trainable(loss.actor_network_params), lr=1e-3)
-    oc = torch.optim.Adam(trainable(loss.qvalue_network_params), lr=1e-3)
-    if method == "td3":
-        stepper = TD3OptimizationStepper(oa, oc, policy_update_delay=2)
-    else:
-        stepper = RGCACOptimizationStepper(oa, oc, torch.optim.Adam([loss.log_lambda], lr=1e-2),
-                                           policy_update_delay=2)
-    trainer = StubTrainer(loss)
-    return loss, lambda td: stepper.step(trainer, td), SoftUpdate(loss, tau=0.05)
-
-
 def assert_summaries_close(new: dict, ref: dict, rtol=1e-4):
-    """Tolerances for the same code on another CPU, not for another equation: the golden file
-    was written on one machine, and on an AMD EPYC one (session 15) the matmuls' summation
-    order gave RGCAC's losses 7e-6 relative and its actor weights' sum 4e-5 absolute (the
-    attack's gradient through the actor amplifies rounding). A changed equation moves the
+    """Tolerances for the same code on another CPU, not for another equation: on another
+    CPU the matmuls' summation order can move RGCAC's losses by ~7e-6 relative and its actor
+    weights' sum by ~4e-5 absolute (the attack's gradient through the actor amplifies
+    rounding). A changed equation moves the
     losses by far more than 1e-4 (beta 0.012 for 0.01 moves them by 34 %). The sum of ~1e5
     weights of mixed sign is ill-conditioned, so it is compared to 1e-4 of the weights' L2
     norm (sqrt of the sum of squares) rather than to its own size."""
@@ -69,9 +47,9 @@ def assert_summaries_close(new: dict, ref: dict, rtol=1e-4):
                 assert got == pytest.approx(values, rel=rtol, abs=1e-6), (method, name)
 
 
-def test_same_losses_and_weights_as_before_the_refactor(env):
+def test_six_learning_steps_give_the_recorded_losses_and_weights(env):
     """6 same-seed learning steps of TD3 and RGCAC (critic, actor, lambda, target updates)
-    give the losses and weights that the fused steppers of b556c9a gave."""
+    give the recorded losses and weights."""
     golden = json.loads(GOLDEN.read_text())
     assert golden["steps"] == STEPS
     new = record(build)
@@ -163,8 +141,8 @@ def test_a_checkpoint_of_b556c9a_loads_and_acts_the_same():
     from rgcrl_trl.checkpointing import load_checkpoint
     from rgcrl_trl.evaluate import load_policy
 
-    ref = json.loads(GOLDEN.read_text())["checkpoint"]
-    path = GOLDEN.parent / ref["file"]
+    path = GOLDEN.parent / "rgcrl_reach_checkpoint_b556c9a.pt"
+    ref = json.loads(path.with_suffix(".json").read_text())
     actor, normalizer, cfg = load_policy(path)
     g = torch.Generator().manual_seed(ref["input_seed"])
     obs = torch.randn(8, 6, generator=g) * ref["obs_scale"]
