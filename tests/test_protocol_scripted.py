@@ -14,6 +14,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, exploration_type
 
 from rgcrl_trl import sweep
 from rgcrl_trl.attacks.base import Attack
@@ -43,6 +44,7 @@ class ScriptedEnv(EnvBase):
     def __init__(self, episodes=EPISODES):
         super().__init__(batch_size=())
         self.episodes, self.e, self.t = episodes, -1, 0
+        self.actions = []          # every action the env was given, in order
         self.observation_spec = Composite(
             observation=Unbounded(shape=(2,)), desired_goal=Unbounded(shape=(1,)),
             is_success=Categorical(2, shape=(1,), dtype=torch.bool))
@@ -60,6 +62,7 @@ class ScriptedEnv(EnvBase):
         return TensorDict(self._obs(False), [])
 
     def _step(self, tensordict):
+        self.actions.append(tensordict["action"].tolist())
         success = self.episodes[self.e]["success"][self.t]
         self.t += 1
         last = self.t == len(self.episodes[self.e]["success"])
@@ -70,9 +73,14 @@ class ScriptedEnv(EnvBase):
         return seed
 
 
+def _act(s, g):
+    """a = s[:2] when deterministic; +100 otherwise (so a random-mode evaluation shows)."""
+    noise = 0.0 if exploration_type() == ExplorationType.DETERMINISTIC else 100.0
+    return s[..., :2] * 1.0 + noise
+
+
 def policy():
-    return TensorDictModule(lambda s, g: s[..., :2] * 1.0, in_keys=["observation", "desired_goal"],
-                            out_keys=["action"])
+    return TensorDictModule(_act, in_keys=["observation", "desired_goal"], out_keys=["action"])
 
 
 class Doubling(Attack):
@@ -104,6 +112,37 @@ def test_robustness_is_f_averaged_over_each_episodes_steps_then_over_episodes():
     assert out["success_std"] == pytest.approx(math.sqrt(2 / 3 * 1 / 3))
     short = evaluate_under_attack(ScriptedEnv(), policy(), Doubling(policy()), 1, 10)
     assert set(short) == {"success_rate", "success_std", "robustness", "robustness_std"}
+
+
+def test_the_deterministic_policy_acts_on_what_it_observes():
+    """Clean: a_t = s_t[:2]; under attack (Fig. 4): a_t = pi(s~_t) = 2 s_t[:2]."""
+    env = ScriptedEnv(EPISODES[:1])
+    evaluate_policy(env, policy(), 1, 10)
+    assert env.actions == [[3.0, 4.0], [0.0, 1.0], [6.0, 8.0]]
+    env = ScriptedEnv(EPISODES[:1])
+    evaluate_under_attack(env, policy(), Doubling(policy()), 1, 10)
+    assert env.actions == [[6.0, 8.0], [0.0, 2.0], [12.0, 16.0]]
+
+
+def test_episode_length_defaults_and_argument_checks():
+    """Without max_steps: the env's max_episode_steps, else 50 (evaluate_policy); 50
+    (evaluate_under_attack). The per-episode lists are opt-in; episodes must be >= 1."""
+    long = [{"obs": [(1, 0)] * 61, "success": [False] * 59 + [True]}]  # 60 steps
+    assert evaluate_policy(ScriptedEnv(long), policy(), 1)["success_rate"] == 0.0  # cut at 50
+    env = ScriptedEnv(long)
+    env.max_episode_steps = 60
+    out = evaluate_policy(env, policy(), 1)
+    assert out["success_rate"] == 1.0 and len(env.actions) == 60 and "successes" not in out
+    env = ScriptedEnv(long)
+    out = evaluate_under_attack(env, policy(), Doubling(policy()), 1)
+    assert len(env.actions) == 50 and out["success_rate"] == 0.0
+    assert "successes" not in out and "robustness_per_episode" not in out
+    assert evaluate_policy(ScriptedEnv(), policy(), 1, 10)["episodes"] == 1
+    for bad in (0, -1, 2.0):
+        with pytest.raises(ValueError, match="episodes must be a positive int"):
+            evaluate_policy(ScriptedEnv(), policy(), bad, 10)
+        with pytest.raises(ValueError, match="episodes must be a positive int"):
+            evaluate_under_attack(ScriptedEnv(), policy(), Doubling(policy()), bad, 10)
 
 
 def test_an_episode_cut_at_max_steps_is_judged_at_its_cut():
