@@ -127,15 +127,17 @@ def test_the_deterministic_policy_acts_on_what_it_observes():
 def test_episode_length_defaults_and_argument_checks():
     """Without max_steps: the env's max_episode_steps, else 50 (evaluate_policy); 50
     (evaluate_under_attack). The per-episode lists are opt-in; episodes must be >= 1."""
-    long = [{"obs": [(1, 0)] * 61, "success": [False] * 59 + [True]}]  # 60 steps
-    assert evaluate_policy(ScriptedEnv(long), policy(), 1)["success_rate"] == 0.0  # cut at 50
+    # 60 steps, at the goal after step 50 only
+    long = [{"obs": [(1, 0)] * 61, "success": [False] * 49 + [True] + [False] * 10}]
+    env = ScriptedEnv(long)
+    assert evaluate_policy(env, policy(), 1)["success_rate"] == 1.0 and len(env.actions) == 50
     env = ScriptedEnv(long)
     env.max_episode_steps = 60
     out = evaluate_policy(env, policy(), 1)
-    assert out["success_rate"] == 1.0 and len(env.actions) == 60 and "successes" not in out
+    assert out["success_rate"] == 0.0 and len(env.actions) == 60 and "successes" not in out
     env = ScriptedEnv(long)
     out = evaluate_under_attack(env, policy(), Doubling(policy()), 1)
-    assert len(env.actions) == 50 and out["success_rate"] == 0.0
+    assert len(env.actions) == 50 and out["success_rate"] == 1.0
     assert "successes" not in out and "robustness_per_episode" not in out
     assert evaluate_policy(ScriptedEnv(), policy(), 1, 10)["episodes"] == 1
     for bad in (0, -1, 2.0):
