@@ -349,3 +349,50 @@ def test_every_attack_spends_at_most_each_budget_on_its_own_block(name):
     assert (m.abs().sum(-1) <= DM * (1 + 1e-5)).all() and (a.abs().sum(-1) <= DA * (1 + 1e-5)).all()
     assert (m.abs().sum(-1) > DA * 1.5).any()          # it uses the larger budget where it has it
     torch.testing.assert_close(s_t, (1 + m) * td["observation"] + a)
+
+
+class _ModeLinear(torch.nn.Module):
+    """pi(s||g) = W s + V g when deterministic, 3 (W s + V g) otherwise (so the mode shows)."""
+
+    W = torch.tensor([[1.0, 0.0, 2.0, 0.0], [0.0, -1.0, 0.0, 3.0]])
+    V = torch.tensor([[0.5, 0.5, 0.5], [1.0, -1.0, 0.0]])
+
+    def forward(self, s, g):
+        from torchrl.envs.utils import ExplorationType, exploration_type
+        a = s @ self.W.T + g @ self.V.T
+        return a if exploration_type() == ExplorationType.DETERMINISTIC else 3 * a
+
+
+def _policies():
+    """The same pi as a plain module (called on its tensors), as a two-module sequence and as
+    a module with a second output (both called on a tensordict)."""
+    from tensordict.nn import TensorDictSequential
+    net = _ModeLinear()
+    plain = TensorDictModule(net, in_keys=["observation", "desired_goal"], out_keys=["action"])
+    seq = TensorDictSequential(
+        TensorDictModule(net, in_keys=["observation", "desired_goal"], out_keys=["pre"]),
+        TensorDictModule(lambda x: x * 1.0, in_keys=["pre"], out_keys=["action"]))
+    two = TensorDictModule(lambda s, g: (net(s, g), s.sum(-1, keepdim=True)),
+                           in_keys=["observation", "desired_goal"], out_keys=["action", "extra"])
+    return {"plain": plain, "sequence": seq, "two_outputs": two}
+
+
+@pytest.mark.parametrize("kind", ["plain", "sequence", "two_outputs"])
+def test_policy_divergence_is_eq4_for_any_tensordict_policy_in_its_mode(kind):
+    from torchrl.envs.utils import ExplorationType
+    td = TensorDict(observation=torch.tensor([[1.0, 2.0, 3.0, 4.0], [0.0, 0.0, 0.0, 0.0]]),
+                    desired_goal=torch.tensor([[1.0, 1.0, 1.0], [2.0, 0.0, -1.0]]),
+                    batch_size=[2])
+    before = td.clone()
+    shift = torch.tensor([[0.1, 0.0, 0.0, 0.0], [0.0, 0.2, 0.1, 0.1]])
+    perturbed = {"observation": td["observation"] + shift}
+    want = torch.tensor([0.1, math.sqrt(0.05)])
+    f = PolicyDivergence(_policies()[kind])
+    torch.testing.assert_close(f(td, perturbed), want)                 # deterministic default
+    assert f.n_policy_calls == 2                                        # clean and perturbed
+    torch.testing.assert_close(f.action(td), td["observation"] @ _ModeLinear.W.T
+                               + td["desired_goal"] @ _ModeLinear.V.T)
+    assert f.n_policy_calls == 3
+    assert (td == before).all()                                         # the input is not written
+    noisy = PolicyDivergence(_policies()[kind], exploration_type=ExplorationType.RANDOM)
+    torch.testing.assert_close(noisy(td, perturbed), 3 * want)
