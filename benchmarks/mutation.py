@@ -45,7 +45,8 @@ MODULES = {
     "her": ("rgcrl_trl/her.py", ["tests/test_her.py"], None),
     "rollouts": ("rgcrl_trl/rollouts.py",
                  ["tests/test_protocol_scripted.py", "tests/test_evaluate.py"], None),
-    "envs": ("rgcrl_trl/envs.py", ["tests/test_envs.py", "tests/test_her.py"],
+    "envs": ("rgcrl_trl/envs.py", ["tests/test_envs.py", "tests/test_her.py",
+                                   "tests/test_equations.py"],
              "rgcrl_trl.envs.xǁGoalRewardǁ*"),
 }
 COPY = ["rgcrl_trl", "tests", "recipes", "models", "sota-check", "pyproject.toml", "README.md"]

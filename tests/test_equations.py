@@ -396,3 +396,27 @@ def test_policy_divergence_is_eq4_for_any_tensordict_policy_in_its_mode(kind):
     assert (td == before).all()                                         # the input is not written
     noisy = PolicyDivergence(_policies()[kind], exploration_type=ExplorationType.RANDOM)
     torch.testing.assert_close(noisy(td, perturbed), 3 * want)
+
+
+# ------------------------------------------------------------------ the goal reward
+def test_goal_reward_and_success_at_and_around_the_threshold():
+    """panda-gym's definitions: reward = -(d > threshold) (sparse) or -d (dense), success =
+    d < threshold, d the L2 distance over the last dim, for any batch shape; default 0.05."""
+    from rgcrl_trl.envs import GoalReward
+    goal = torch.zeros(2, 4, 3)
+    achieved = torch.zeros(2, 4, 3)
+    achieved[..., 0] = torch.tensor([0.0, 0.04, 0.05, 0.06])       # d per step of 4
+    achieved[1, :, 1] = 0.0
+    sparse, dense = GoalReward(), GoalReward(0.05, "dense")
+    want = torch.tensor([0.0, 0.0, 0.0, -1.0]).expand(2, 4).unsqueeze(-1)
+    torch.testing.assert_close(sparse(achieved, goal), want)       # at d == 0.05: reward 0
+    assert sparse.is_success(achieved, goal).squeeze(-1).tolist() == [[True, True, False, False]] * 2
+    torch.testing.assert_close(dense(achieved, goal), -achieved[..., :1])
+    # the distance runs over the goal's coordinates, not over another dim
+    achieved[0, 0] = torch.tensor([0.03, 0.04, 0.0])               # d = 0.05
+    torch.testing.assert_close(sparse.distance(achieved, goal)[0, 0], torch.tensor([0.05]))
+    for bad in (0.0, -0.1):
+        with pytest.raises(ValueError, match="distance_threshold must be > 0"):
+            GoalReward(bad)
+    with pytest.raises(ValueError, match="reward_type"):
+        GoalReward(0.05, "shaped")
