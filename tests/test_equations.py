@@ -420,3 +420,37 @@ def test_goal_reward_and_success_at_and_around_the_threshold():
             GoalReward(bad)
     with pytest.raises(ValueError, match="reward_type"):
         GoalReward(0.05, "shaped")
+
+
+def test_budgets_of_two_keys_of_different_sizes():
+    """keys=[observation (3), extra (2)]: four blocks [m_obs, a_obs, m_extra, a_extra], each its
+    own ball (the budgets apply per key)."""
+    P = PerturbationSet(delta_m=DM, delta_a=DA, keys=["observation", "extra"])
+    dims = (3, 2)
+    assert repr(P) == "PerturbationSet(delta_m=0.2, delta_a=0.05, keys=['observation', 'extra'])"
+    assert P.size(dims) == 10
+    torch.testing.assert_close(P.block_sum(torch.ones(1, 10), dims),
+                               torch.tensor([[3.0, 3.0, 2.0, 2.0]]))
+    torch.testing.assert_close(P.block_expand(torch.tensor([[1.0, 2.0, 3.0, 4.0]]), dims),
+                               torch.tensor([[1.0, 1, 1, 2, 2, 2, 3, 3, 4, 4]]))
+    r = P.radius_vector(dims, dtype=torch.float64)
+    assert r.dtype == torch.float64
+    torch.testing.assert_close(r, torch.tensor([DM] * 3 + [DA] * 3 + [DM] * 2 + [DA] * 2,
+                                               dtype=torch.float64))
+    radii = P.radii(dims, dtype=torch.float64)
+    assert radii.dtype == torch.float64 and radii.tolist() == [DM, DA, DM, DA]
+    delta = torch.tensor([
+        [0.1, 0.0, 0.0, 0.0, 0.0, 0.05, 0.2, 0.0, 0.0, 0.0],    # every block inside
+        [0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.15, 0.1, 0.0, 0.0],    # m_extra = 0.25 > 0.2
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.03, -0.03],  # a_extra = 0.06 > 0.05
+    ])
+    torch.testing.assert_close(P.norms(delta, dims), torch.tensor(
+        [[0.1, 0.05, 0.2, 0.0], [0.1, 0.0, 0.25, 0.0], [0.0, 0.0, 0.0, 0.06]]))
+    assert P.is_feasible(delta, dims).tolist() == [True, False, False]
+    obs = {"observation": torch.tensor([[1.0, 2.0, 3.0]]).expand(3, 3),
+           "extra": torch.tensor([[10.0, -10.0]]).expand(3, 2)}
+    out = P.apply(obs, delta, dims)
+    torch.testing.assert_close(out["observation"][0], torch.tensor([1.1, 2.0, 3.05]))
+    torch.testing.assert_close(out["extra"][1], torch.tensor([11.5, -11.0]))
+    proj = P.project(delta[1:2], dims)                    # only m_extra moves: (0.15, 0.1) -> 0.2
+    torch.testing.assert_close(proj, torch.tensor([[0.1, 0, 0, 0, 0, 0, 0.125, 0.075, 0, 0]]))
