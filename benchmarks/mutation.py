@@ -29,11 +29,23 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
+def deselect(*node_ids: str) -> list[str]:
+    """pytest arguments leaving out the tests whose node ids start with ``node_ids``."""
+    return [arg for node in node_ids for arg in ("--deselect", node)]
+
+
 #: module -> (file, test files whose fast tests check it, mutant-name glob or None for all)
 MODULES = {
     "perturbation": ("rgcrl_trl/attacks/perturbation.py",
                      ["tests/test_attacks.py", "tests/test_equations.py",
-                      "tests/test_nonfinite_inputs.py"], None),
+                      "tests/test_nonfinite_inputs.py",
+                      # two thirds of test_attacks' time, testing the attacks, not the set
+                      # (the per-block budgets of every attack: test_equations.py)
+                      *deselect("tests/test_attacks.py::test_every_attack_stays_in_budget",
+                                "tests/test_attacks.py::test_seeded_runs_repeat_exactly",
+                                "tests/test_attacks.py::test_mixed_draws_and_records_kind",
+                                "tests/test_attacks.py::test_observation_attack_env",
+                                "tests/test_attacks.py::test_strongest_is_never_weaker")], None),
     "objective": ("rgcrl_trl/attacks/objective.py",
                   ["tests/test_attacks.py", "tests/test_equations.py"], None),
     "rgcac": ("rgcrl_trl/objectives/rgcac.py",

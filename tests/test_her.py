@@ -248,3 +248,71 @@ def test_row_packed_storage_falls_back_and_survives_a_state_dict_load():
     b = fresh.sample()
     for key in a.keys(True, True):
         assert torch.equal(a[key], b[key]), key
+
+
+@pytest.mark.parametrize("strategy", ["future", "final", "episode"])
+def test_the_draws_are_the_documented_formulas(strategy):
+    """With a seeded generator, (u0, u1, u2) = rand(3, B): t = floor(u0 T); the goal step is
+    t + floor(u1 (T - t)) (future), T - 1 (final) or floor(u1 T) (episode); relabelled iff
+    u2 < ratio. Worked out here from the same seeded draws, and the global RNG is not used."""
+    B = 400
+    episodes = torch.stack([episode(e) for e in range(B)])          # one episode per row
+    her = HERTransform(REWARD, T, strategy=strategy, relabel_ratio=0.6,
+                       generator=torch.Generator().manual_seed(5))
+    torch.manual_seed(123)                                          # must not matter
+    out = her(episodes.clone())
+    u = torch.rand(3, B, generator=torch.Generator().manual_seed(5))
+    t = (u[0] * T).long()
+    goal_step = {"future": t + (u[1] * (T - t)).long(), "final": torch.full_like(t, T - 1),
+                 "episode": (u[1] * T).long()}[strategy]
+    relabel = u[2] < 0.6
+    assert torch.equal(out["observation"][:, 1].long(), t)
+    assert torch.equal(out["relabelled"], relabel)
+    # a relabelled goal is ("next", "achieved_goal") at the goal step: (e, goal_step + 1, 0)
+    assert torch.equal(out["desired_goal"][relabel, 1].long(), goal_step[relabel] + 1)
+    assert torch.equal(out["desired_goal"][~relabel, 0], torch.full(((~relabel).sum(),), ORIGINAL))
+    if strategy != "final":                                         # every step is drawn
+        assert set(goal_step.tolist()) == set(range(T))
+    if strategy == "future":
+        assert (goal_step >= t).all()
+    torch.manual_seed(0)
+    again = HERTransform(REWARD, T, strategy=strategy, relabel_ratio=0.6,
+                         generator=torch.Generator().manual_seed(5))(episodes.clone())
+    assert torch.equal(again["desired_goal"], out["desired_goal"])
+
+
+def test_forward_keeps_any_leading_shape_and_the_stored_dtypes():
+    """[2, 3, T] episodes give [2, 3] transitions; a float64 reward stays float64; a reward
+    function without is_success leaves the stored success flag; episodes without a done
+    entry are accepted."""
+    eps = torch.stack([episode(e) for e in range(6)]).reshape(2, 3, T)
+    out = HERTransform(REWARD, T, relabel_ratio=1.0)(eps.clone())
+    assert out.shape == (2, 3)
+    assert torch.equal(out["desired_goal"][..., 0], out["observation"][..., 0])   # same episode
+    ep = episode(0)
+    ep["next", "reward"] = ep["next", "reward"].double()
+    ep["next", "is_success"] = torch.ones(T, 1, dtype=torch.bool)     # not what the goals say
+    plain = lambda ag, g: REWARD(ag, g)  # noqa: E731  (no is_success method)
+    out = HERTransform(plain, T, relabel_ratio=1.0)(ep.unsqueeze(0).clone())
+    assert out["next", "reward"].dtype == torch.float64
+    assert out["next", "is_success"].all()
+    out = HERTransform(REWARD, T, relabel_ratio=1.0)(ep.unsqueeze(0).clone())
+    torch.testing.assert_close(out["next", "is_success"],
+                               REWARD.is_success(out["next", "achieved_goal"], out["desired_goal"]))
+    no_done = episode(1).exclude(("next", "done"))
+    rb = make_her_replay_buffer(REWARD, episode_length=T, buffer_transitions=4 * T, batch_size=8)
+    rb.extend(no_done.unsqueeze(0))
+    assert len(rb) == 1
+
+
+def test_shape_errors_say_what_was_wrong():
+    her = HERTransform(REWARD, T)
+    with pytest.raises(ValueError, match=r"the sampled batch has batch shape \(3, 5\)"):
+        her(torch.stack([episode(0)[:5]] * 3))
+    with pytest.raises(ValueError, match=r"the data written has batch shape \(10,\)"):
+        make_her_replay_buffer(REWARD, episode_length=T, buffer_transitions=4 * T).extend(
+            episode(0))
+    for bad in (0, -1, 2.5, None):
+        with pytest.raises(ValueError, match="episode_length must be a positive int"):
+            HERTransform(REWARD, bad)
+    HERTransform(REWARD, 1)
