@@ -454,3 +454,15 @@ def test_budgets_of_two_keys_of_different_sizes():
     torch.testing.assert_close(out["extra"][1], torch.tensor([11.5, -11.0]))
     proj = P.project(delta[1:2], dims)                    # only m_extra moves: (0.15, 0.1) -> 0.2
     torch.testing.assert_close(proj, torch.tensor([[0.1, 0, 0, 0, 0, 0, 0.125, 0.075, 0, 0]]))
+
+
+def test_vertex_oracle_puts_each_budget_on_its_largest_gradient_coordinate():
+    """argmax over the set of <grad, delta>: per block, +-radius on the coordinate of largest
+    |grad| with its sign; a zero-radius block stays 0 and does not stop the later blocks."""
+    P = PerturbationSet(delta_m=0.0, delta_a=1.0)
+    grad = torch.tensor([[0.1, -0.5, 0.2, 0.3, -0.9, 0.0],
+                         [2.0, 0.0, 0.0, 0.0, 0.0, 0.4]], dtype=torch.float64)
+    out = P.vertex_oracle(grad, (3,))
+    assert out.dtype == torch.float64
+    torch.testing.assert_close(out, torch.tensor([[0.0, 0, 0, 0, -1.0, 0],
+                                                  [0.0, 0, 0, 0, 0, 1.0]], dtype=torch.float64))
