@@ -466,3 +466,26 @@ def test_vertex_oracle_puts_each_budget_on_its_largest_gradient_coordinate():
     assert out.dtype == torch.float64
     torch.testing.assert_close(out, torch.tensor([[0.0, 0, 0, 0, -1.0, 0],
                                                   [0.0, 0, 0, 0, 0, 1.0]], dtype=torch.float64))
+
+
+@pytest.mark.parametrize("action_l2", [0.0, 1.0])
+def test_td3_actor_loss_is_minus_q1_plus_the_action_penalty(action_l2):
+    """TD3's actor: mean_b [ -Q_1(s, pi(s||g), g) + action_l2 mean_i (pi_i / high_i)^2 ],
+    critics detached; only Q_1 is reported."""
+    loss, norm = make_loss(GoalConditionedTD3Loss, action_l2=action_l2)
+    td = hand_batch()
+    got, meta = loss.actor_loss(td.clone())
+    a = pi(loss.actor_network_params, norm, td["observation"], td["desired_goal"])
+    q1 = q(loss.qvalue_network_params.detach(), 0, norm, td["observation"], td["desired_goal"], a)
+    expected = (-q1 + action_l2 * ((a / HIGH) ** 2).mean(-1)).mean()
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(meta["state_action_value_actor"], q1.detach()[None],
+                               rtol=1e-5, atol=1e-6)
+    grads = torch.autograd.grad(got, leaves(loss.qvalue_network_params), allow_unused=True)
+    assert all(g is None for g in grads)
+
+
+def test_next_key_prefixes_plain_and_nested_keys():
+    from rgcrl_trl.objectives.td3 import next_key
+    assert next_key("reward") == ("next", "reward")
+    assert next_key(("agent", "reward")) == ("next", "agent", "reward")

@@ -62,7 +62,8 @@ def test_critic_loss_names_the_non_finite_entry(key):
     loss, _ = make_loss()
     td = hand_batch()
     td[key].view(-1)[0] = float("inf")
-    with pytest.raises(ValueError, match=re.escape(f"value_loss: the entry {key!r} holds non-finite")):
+    with pytest.raises(ValueError, match=re.escape(
+            f"RGCACLoss.value_loss: the entry {key!r} holds non-finite")):
         loss.value_loss(td)
     with pytest.raises(ValueError, match="holds non-finite"):
         loss(td)
@@ -73,11 +74,12 @@ def test_actor_and_dual_losses_name_the_non_finite_entry(key):
     loss, _ = make_loss()
     td = hand_batch()
     td[key][2, 0] = float("nan")
-    with pytest.raises(ValueError, match=f"RGCACLoss: the entry {key!r} holds non-finite"):
+    with pytest.raises(ValueError, match=f"^RGCACLoss: the entry {key!r} holds non-finite"):
         loss.actor_loss(td)
     with pytest.raises(ValueError, match=f"{key!r} holds non-finite"):
         loss.lambda_loss(td)
     if key != "observation_perturbed":                  # TD3 does not read s~
         td3, _ = make_loss(GoalConditionedTD3Loss)
-        with pytest.raises(ValueError, match=f"actor_loss: the entry {key!r} holds non-finite"):
+        with pytest.raises(ValueError, match=f"^GoalConditionedTD3Loss.actor_loss: the entry "
+                                             f"{key!r} holds non-finite"):
             td3.actor_loss(td)
