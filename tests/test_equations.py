@@ -148,6 +148,14 @@ def test_critic_loss_is_clipped_double_q_on_the_smoothed_target_action(cls):
     torch.testing.assert_close(meta["target_value"], y, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(meta["pred_value"], torch.stack(cur), rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    # forward writes each sample's priority: the larger of the twin squared TD errors
+    torch.manual_seed(11)
+    out_td = td.clone()
+    loss(out_td)
+    torch.testing.assert_close(out_td["td_error"],
+                               torch.maximum((cur[0] - y) ** 2, (cur[1] - y) ** 2),
+                               rtol=1e-5, atol=1e-6)
+    assert "observation_perturbed" in loss.in_keys or cls is not RGCACLoss
     # the target is a constant: the gradient reaches the critics only, never the targets
     got.backward()
     assert all(p.grad is None for p in loss.actor_network_params.values(True, True))
@@ -489,3 +497,65 @@ def test_next_key_prefixes_plain_and_nested_keys():
     from rgcrl_trl.objectives.td3 import next_key
     assert next_key("reward") == ("next", "reward")
     assert next_key(("agent", "reward")) == ("next", "agent", "reward")
+
+
+@pytest.mark.parametrize("by_norm", [True, False])
+def test_stepper_clips_the_critic_and_actor_gradients_but_not_the_dual_step(by_norm):
+    """The trainer's clip_norm: the SGD steps of critic and actor move their parameters by
+    lr * clip (by norm: the whole step's L2 norm; by value: no coordinate more than that);
+    the dual step is not clipped: log_lambda still moves by lr (mean f - beta)."""
+    loss, norm = make_loss(lambda_init=0.5)
+    td = hand_batch()
+    td["observation_perturbed"] = td["observation"] + 5 * (td["observation_perturbed"] -
+                                                           td["observation"])
+    clip, lr = 1e-3, 0.1
+    stepper = RGCACOptimizationStepper(
+        torch.optim.SGD(leaves(loss.actor_network_params), lr=lr),
+        torch.optim.SGD(leaves(loss.qvalue_network_params), lr=lr),
+        torch.optim.SGD([loss.log_lambda], lr=lr), policy_update_delay=1)
+
+    class _Trainer:
+        loss_module, clip_norm, clip_grad_norm, replay_buffer = loss, clip, by_norm, None
+
+        @staticmethod
+        def compute_loss(td, method):
+            return getattr(loss, method)(td)
+    _, f, _ = expected_actor_loss(loss, norm, td, 0.5)
+    before = {name: [p.detach().clone() for p in leaves(getattr(loss, name))]
+              for name in ("actor_network_params", "qvalue_network_params")}
+    stepper.step(_Trainer, td.clone())
+    for name, old in before.items():
+        step = torch.cat([(p.detach() - p0).reshape(-1)
+                          for p, p0 in zip(leaves(getattr(loss, name)), old)])
+        if by_norm:
+            assert float(step.norm()) == pytest.approx(lr * clip, rel=1e-3), name
+        else:
+            assert float(step.abs().max()) == pytest.approx(lr * clip, rel=1e-3), name
+    assert float(loss.log_lambda) == pytest.approx(
+        math.log(0.5) + lr * (float(f.mean()) - BETA), abs=1e-6)
+
+
+def test_stepper_defaults_delay_the_actor_by_two_and_clear_the_gradients():
+    loss, _ = make_loss()
+    opts = [torch.optim.SGD(leaves(loss.actor_network_params), lr=0.1),
+            torch.optim.SGD(leaves(loss.qvalue_network_params), lr=0.1),
+            torch.optim.SGD([loss.log_lambda], lr=0.1)]
+    stepper = RGCACOptimizationStepper(*opts)
+
+    class _Trainer:
+        loss_module, clip_norm, clip_grad_norm, replay_buffer = loss, None, True, None
+
+        @staticmethod
+        def compute_loss(td, method):
+            return getattr(loss, method)(td)
+    actor0 = [p.detach().clone() for p in leaves(loss.actor_network_params)]
+    moved = []
+    for _ in range(4):
+        stepper.step(_Trainer, hand_batch())
+        moved.append(not all(torch.equal(p, p0) for p, p0 in
+                             zip(leaves(loss.actor_network_params), actor0)))
+        actor0 = [p.detach().clone() for p in leaves(loss.actor_network_params)]
+        assert all(p.grad is None for p in leaves(loss.qvalue_network_params))
+        assert all(p.grad is None for p in leaves(loss.actor_network_params))
+        assert loss.log_lambda.grad is None
+    assert moved == [False, True, False, True]
