@@ -154,6 +154,18 @@ def synthetic_batch(env, n: int = BATCH, seed: int = 0):
     }, [n])
 
 
+def stepper_host(loss):
+    """The part of torchrl's Trainer that a stepper reads, for timing a stepper alone."""
+    class _Trainer:
+        loss_module = loss
+        clip_grad_norm, clip_norm, replay_buffer = True, None, None
+
+        @staticmethod
+        def compute_loss(td, method=None):
+            return loss(td) if method is None else getattr(loss, method)(td)
+    return _Trainer
+
+
 def build_update(env, method: str, variant: str):
     """``step_fn``: one learning step (stepper.step + the target update) as the recipes do."""
     from torchrl.objectives import SoftUpdate, TD3Loss
@@ -187,13 +199,7 @@ def build_update(env, method: str, variant: str):
     else:
         stepper = RGCACOptimizationStepper(oa, oc, adam([loss.log_lambda]), policy_update_delay=2)
 
-    class _Trainer:  # what a stepper reads from torchrl's Trainer
-        loss_module = loss
-        clip_grad_norm, clip_norm, replay_buffer = True, None, None
-
-        @staticmethod
-        def compute_loss(td, method=None):
-            return loss(td) if method is None else getattr(loss, method)(td)
+    _Trainer = stepper_host(loss)
 
     batch = synthetic_batch(env)
 
@@ -333,13 +339,7 @@ def build_learning_step(task: str, method: str, batch: int, fill: int = 10**4):
     else:
         stepper = TD3OptimizationStepper(oa, oc, policy_update_delay=cfg.optim.policy_delay)
 
-    class _Trainer:  # what a stepper reads from torchrl's Trainer
-        loss_module = loss
-        clip_grad_norm, clip_norm, replay_buffer = True, None, None
-
-        @staticmethod
-        def compute_loss(td, method=None):
-            return loss(td) if method is None else getattr(loss, method)(td)
+    _Trainer = stepper_host(loss)
 
     def learn(sample):
         stepper.step(_Trainer, sample)
