@@ -48,7 +48,8 @@ def code_commit(path: str | Path | None = None) -> str | None:
     return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
 
 
-def _method(config: dict) -> str:
+def recipe_method(config: dict) -> str:
+    """The recipe (``td3_her``, ``rgcrl``, ...) that wrote a saved config, from its sections."""
     for section, name in (("adversary", "adversary"), ("rgcac", "rgcrl"), ("sac", "sac_her"),
                           ("rddpg", "rddpg_her")):
         if section in config:
@@ -90,7 +91,7 @@ def export_policy(src: str | Path, dst: str | Path, *, commit: str | None = None
     commit = commit or weights.get("commit")
     if not commit:
         raise ValueError(f"{str(src)!r} records no commit; pass commit= (the run's code)")
-    meta = {"task": config["env"]["task"], "method": _method(config),
+    meta = {"task": config["env"]["task"], "method": recipe_method(config),
             "seed": config["env"]["seed"], "commit": commit, "env_steps": weights.get("env_steps")}
     dropped = weights.get(REPLAY_DROPPED) or _summary_drops(src)
     if dropped:   # not the uninterrupted run: the release says where its buffer was dropped

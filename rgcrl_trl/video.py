@@ -34,7 +34,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rgcrl_trl.attacks import ObservationAttack
 from rgcrl_trl.envs import make_env, panda_task
+from rgcrl_trl.export import recipe_method
 from rgcrl_trl.rollouts import DIVERGENCE_KEY
+from rgcrl_trl.sweep.pool import LABELS
 
 __all__ = ["CAMERA", "FORMATS", "Panel", "check_video_path", "compose", "final_video",
            "log_video_file", "method_label", "record_policies", "record_video",
@@ -216,11 +218,8 @@ def _check_attack(attack: str) -> None:
 
 def method_label(cfg: dict) -> str:
     """The method of a recipe config, as the paper's tables name it."""
-    for section, name in (("adversary", "adversary"), ("rgcac", "RGCRL"), ("sac", "SAC-HER"),
-                          ("rddpg", "RDDPG-HER")):
-        if section in cfg:
-            return name
-    return "TD3-HER"
+    method = recipe_method(cfg)
+    return LABELS.get(method, method)
 
 
 def record_policies(policies, path, *, task: str, attack: str = "mixed", clean: bool = True,
