@@ -32,8 +32,8 @@ from rgcrl_trl.envs import goal_reward_fn, make_env
 from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
 from rgcrl_trl.objectives.target_update import PolyakUpdate
 from rgcrl_trl.pipeline import (eval_seed, make_agent, make_buffer, make_collector,
-                                make_td3_optimizers, make_trainer, register_standard_hooks,
-                                setup_run, td3_loss_kwargs, train, cli)
+                                make_td3_optimizers, make_trainer, make_value_estimator,
+                                register_standard_hooks, setup_run, td3_loss_kwargs, train, cli)
 
 CONFIG = Path(__file__).with_name("config_adversary.yaml")
 
@@ -63,6 +63,10 @@ def validate_adversary(cfg):
     if cfg.replay.relabel_ratio != 0:
         raise ConfigError(f"replay.relabel_ratio={cfg.replay.relabel_ratio!r} is invalid for an "
                           f"adversary: a relabelled goal would change the victim's task; must be 0")
+    if cfg.optim.clip_target:
+        raise ConfigError("optim.clip_target=true is invalid for an adversary: its bounds are "
+                          "those of the {-1, 0} goal reward, and the adversary's reward is "
+                          "another one; must be false")
     return cfg
 
 
@@ -97,7 +101,7 @@ def main(overrides=None):
 
     # 3. TD3 (clipped double-Q, target smoothing), as TD3-HER
     loss = GoalConditionedTD3Loss(actor, critic, loss_function="l2", **td3_loss_kwargs(cfg, env))
-    loss.make_value_estimator(gamma=cfg.optim.gamma)
+    make_value_estimator(cfg, loss)
     target_update = PolyakUpdate(loss, tau=cfg.optim.tau)   # SoftUpdate, less Python per step
 
     # 4. collector and replay buffer (whole episodes, no relabelling: replay.relabel_ratio=0;

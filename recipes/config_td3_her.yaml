@@ -35,6 +35,8 @@ optim:
   action_l2: 0.0           # weight of the original HER code's actor penalty action_l2 * mean((pi/a_max)^2) (HER code: 1;
                            # paper, Table I: none, so 0). Keeps a deterministic actor off the tanh bounds
                            # (rgcrl_trl/objectives/action_penalty.py); TD3-HER, RDDPG-HER, RGCRL, adversary; SAC-HER refuses != 0
+  clip_target: false       # true: critic targets clamped to the sparse reward's return range [-1/(1-gamma), 0] (the HER code's
+                           # clip_return; paper: none; rgcrl_trl/objectives/bounded_target.py). Needs the {-1, 0} goal reward
   on_nonfinite: raise      # a NaN/inf loss or gradient: "raise" (error naming it and the step) | "skip" (drop that step, count it)
 eval:
   episodes: 10             # clean test episodes after every evaluated epoch

@@ -23,8 +23,9 @@ from rgcrl_trl.config import ConfigError, load_config, validate
 from rgcrl_trl.objectives.action_penalty import PenalisedDDPGLoss
 from rgcrl_trl.objectives.rddpg import AdversarialObservations
 from rgcrl_trl.objectives.target_update import PolyakUpdate
-from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
-                                make_trainer, register_standard_hooks, setup_run, train, cli, trainable)
+from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs, make_trainer,
+                                make_value_estimator, register_standard_hooks, setup_run, train,
+                                cli, trainable)
 from rgcrl_trl.steppers import SummedLossStepper
 
 CONFIG = Path(__file__).with_name("config_rddpg_her.yaml")
@@ -58,7 +59,7 @@ def main(overrides=None):
     loss = PenalisedDDPGLoss(actor, critic, delay_actor=True, delay_value=True,
                              loss_function="l2", action_l2=cfg.optim.action_l2,
                              max_action=env.full_action_spec["action"].space.high)
-    loss.make_value_estimator(gamma=cfg.optim.gamma)
+    make_value_estimator(cfg, loss)
     target_update = PolyakUpdate(loss, tau=cfg.optim.tau)   # SoftUpdate, less Python per step
 
     # 4. adversarial training batches: the critic attack of Pattanaik et al. on the current

@@ -21,8 +21,8 @@ from rgcrl_trl.config import load_config, validate_rgcrl
 from rgcrl_trl.objectives.rgcac import RGCACLoss, RGCACOptimizationStepper
 from rgcrl_trl.objectives.target_update import PolyakUpdate
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
-                                make_td3_optimizers, make_trainer, register_standard_hooks,
-                                setup_run, td3_loss_kwargs, train, cli)
+                                make_td3_optimizers, make_trainer, make_value_estimator,
+                                register_standard_hooks, setup_run, td3_loss_kwargs, train, cli)
 
 CONFIG = Path(__file__).with_name("config_rgcrl.yaml")
 
@@ -41,7 +41,7 @@ def main(overrides=None):
                      lambda_init=cfg.rgcac.lambda_init, lambda_min=cfg.rgcac.lambda_min,
                      lambda_max=cfg.rgcac.lambda_max,
                      robust_goals=cfg.rgcac.get("robust_goals", "all"))
-    loss.make_value_estimator(gamma=cfg.optim.gamma)
+    make_value_estimator(cfg, loss)
     target_update = PolyakUpdate(loss, tau=cfg.optim.tau)   # SoftUpdate, less Python per step
 
     # 4. the loss-side attack (rgcac.train_attack: the mixed attack of Eq. 3 by default),

@@ -24,7 +24,8 @@ from rgcrl_trl.config import ConfigError, load_config, validate
 from rgcrl_trl.models import make_actor_critic, make_sac_actor
 from rgcrl_trl.objectives.target_update import PolyakUpdate
 from rgcrl_trl.pipeline import (make_buffer, make_collector, make_envs, make_trainer,
-                                register_standard_hooks, setup_run, train, cli, trainable)
+                                make_value_estimator, register_standard_hooks, setup_run, train,
+                                cli, trainable)
 from rgcrl_trl.steppers import SummedLossStepper
 
 CONFIG = Path(__file__).with_name("config_sac_her.yaml")
@@ -65,7 +66,7 @@ def main(overrides=None):
                    alpha_init=cfg.sac.alpha_init, min_alpha=cfg.sac.min_alpha,
                    max_alpha=cfg.sac.max_alpha, target_entropy=cfg.sac.target_entropy,
                    action_spec=env.full_action_spec["action"])
-    loss.make_value_estimator(gamma=cfg.optim.gamma)
+    make_value_estimator(cfg, loss)
     target_update = PolyakUpdate(loss, tau=cfg.optim.tau)   # SoftUpdate, less Python per step
 
     # 4. collector (one whole episode per batch, the sampling actor), HER buffer of episodes

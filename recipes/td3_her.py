@@ -19,8 +19,8 @@ from rgcrl_trl.config import load_config, validate
 from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
 from rgcrl_trl.objectives.target_update import PolyakUpdate
 from rgcrl_trl.pipeline import (make_agent, make_buffer, make_collector, make_envs,
-                                make_td3_optimizers, make_trainer, register_standard_hooks,
-                                setup_run, td3_loss_kwargs, train, cli)
+                                make_td3_optimizers, make_trainer, make_value_estimator,
+                                register_standard_hooks, setup_run, td3_loss_kwargs, train, cli)
 
 CONFIG = Path(__file__).with_name("config_td3_her.yaml")
 
@@ -37,7 +37,7 @@ def main(overrides=None):
     # 3. loss: clipped double-Q with target policy smoothing (Eq. 14-17), L2 critic loss
     #    (TorchRL's TD3Loss, its twin critics evaluated as one stacked network)
     loss = GoalConditionedTD3Loss(actor, critic, loss_function="l2", **td3_loss_kwargs(cfg, env))
-    loss.make_value_estimator(gamma=cfg.optim.gamma)
+    make_value_estimator(cfg, loss)
     target_update = PolyakUpdate(loss, tau=cfg.optim.tau)   # SoftUpdate, less Python per step
 
     # 4. collector (one whole episode per batch), replay buffer of episodes + HER

@@ -204,7 +204,8 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 #: those runs did: a saved config without the field resumes when the current value is it
 ADDED_FIELDS = {"rgcac.train_attack": "mixed", "optim.action_l2": 0.0, "env.grasp_start": 0.0,
                 "protocol": "paper", "attack.blackbox_surrogate": "closed_form",
-                "collector.overlap": False, "device": "cpu"}
+                "collector.overlap": False, "device": "cpu",
+                "optim.clip_target": False}
 
 
 def config_differences(saved: dict, current: dict) -> list[str]:

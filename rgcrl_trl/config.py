@@ -39,6 +39,8 @@ def _load_yaml(path: Path) -> DictConfig:
 
 #: protocol layers live in this folder beside the recipe configs: ``protocols/<name>.yaml``
 PROTOCOL_DIR = "protocols"
+#: the section of a protocol layer listing, per method, the layer's settings it skips
+SKIP_FOR = "skip_for"
 
 
 def protocols(config_path: str | Path) -> list[str]:
@@ -52,13 +54,25 @@ def _apply_protocol(base: DictConfig, config_path: Path, name) -> DictConfig:
     """Merge the protocol layer ``name`` onto ``base``.
 
     One layer serves every method: a top-level section that this method's config does not
-    have (e.g. ``rgcac`` for TD3-HER) is skipped; any other unknown key is an error."""
+    have (e.g. ``rgcac`` for TD3-HER) is skipped, and so are the settings the layer's
+    ``skip_for`` section lists for this method (``skip_for: {sac_her: [optim.action_l2]}``:
+    a term the method does not have keeps its own config's value); any other unknown key
+    is an error. The method is read from the config's file name, ``config_<method>.yaml``."""
     if name == "paper":
         return base
     valid = protocols(config_path)
     if name not in valid:
         raise ConfigError(f"protocol={name!r} is invalid: must be one of {valid}")
     layer = OmegaConf.load(config_path.parent / PROTOCOL_DIR / f"{name}.yaml")
+    skips = layer.pop(SKIP_FOR, None) or {}
+    method = config_path.stem.removeprefix("config_")
+    for key in skips.get(method, []):
+        section, _, leaf = str(key).rpartition(".")
+        parent = OmegaConf.select(layer, section) if section else layer
+        if parent is None or leaf not in parent:
+            raise ConfigError(f"protocol {name!r}: {SKIP_FOR}.{method} names {key!r}, which the "
+                              f"layer does not set")
+        parent.pop(leaf)
     for section in [k for k in layer if k not in base]:
         layer.pop(section)
     try:
@@ -173,7 +187,7 @@ def validate(cfg: DictConfig) -> DictConfig:
     _check(isinstance(v, int) and not isinstance(v, bool) and v > 0, "checkpoint.every_epochs",
            v, pos_int)
     for field in ("resume", "checkpoint.keep_state", "eval.attacked", "logger.progress_bar",
-                  "logger.video"):
+                  "logger.video", "optim.clip_target"):
         v = OmegaConf.select(cfg, field)
         _check(isinstance(v, bool), field, v, "must be true or false")
     _check(isinstance(cfg.threads, int) and cfg.threads > 0, "threads", cfg.threads, pos_int)

@@ -22,6 +22,7 @@ from rgcrl_trl.envs import goal_reward_fn, make_env
 from rgcrl_trl.attacks.config import make_mixed_attack  # noqa: F401 (recipes' import)
 from rgcrl_trl.rollouts import evaluate_policy, evaluate_under_attack
 from rgcrl_trl.her import make_her_replay_buffer
+from rgcrl_trl.objectives.bounded_target import bound_value_targets, sparse_return_bounds
 from rgcrl_trl.logger import cfg_to_dict, make_logger
 from rgcrl_trl.training import (EpisodeReplay, EpochEvaluation, FinalArtifacts, NormalizerHook,
                                 ReplayRefill, TrainLog)
@@ -190,6 +191,16 @@ def td3_loss_kwargs(cfg, env) -> dict:
             "num_qvalue_nets": 2,
             "policy_noise": cfg.optim.policy_noise, "noise_clip": cfg.optim.noise_clip,
             "action_l2": cfg.optim.action_l2}
+
+
+def make_value_estimator(cfg, loss):
+    """TD(0) at ``optim.gamma`` for ``loss``; with ``optim.clip_target=true`` its targets are
+    clamped to the sparse reward's return range ``[-1 / (1 - gamma), 0]``
+    (:mod:`rgcrl_trl.objectives.bounded_target`)."""
+    loss.make_value_estimator(gamma=cfg.optim.gamma)
+    if cfg.optim.clip_target:
+        bound_value_targets(loss, *sparse_return_bounds(cfg.optim.gamma))
+    return loss.value_estimator
 
 
 def make_td3_optimizers(cfg, loss):

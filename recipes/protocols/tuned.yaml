@@ -10,3 +10,6 @@ replay:
   batch_size: 1024         # larger batches, fewer steps: the same gradient samples per env step at a
 collector:                 # lower cost per sample (docs/benchmarks.md)
   learning_steps: 12       # 12 x 1024 per 50-step episode = 246 samples per env step (paper protocol: 256)
+skip_for:                  # settings a method does not have, left at its own config's value
+  sac_her: [optim.action_l2]   # the penalty keeps a deterministic actor off the tanh bounds; SAC's actor
+                               # is stochastic and its entropy term does that

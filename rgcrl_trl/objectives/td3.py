@@ -7,7 +7,9 @@ project's networks (:mod:`rgcrl_trl.models`) directly on the loss's parameter te
 
 * critics (Eq. 13-17): ``y = r + gamma * (1 - terminated) * min_z Q'_z(s', a', g)`` with
   ``a' = clip(pi'(s'||g) + clip(c * nu, -noise_clip, noise_clip))`` and the critic loss
-  ``sum_z dist(Q_z(s, a, g), y)``, reduced over the batch (:meth:`value_loss`);
+  ``sum_z dist(Q_z(s, a, g), y)``, reduced over the batch (:meth:`value_loss`); ``y`` is
+  clamped to the return's range when the value estimator is a
+  :class:`~rgcrl_trl.objectives.bounded_target.BoundedTD0Estimator` (off by default);
 * actor: ``-Q_1(s, pi(s||g), g)`` with the critics detached (:meth:`actor_loss`), plus, with
   ``action_l2 > 0`` (off by default), the original HER code's ``action_l2 * mean((pi /
   a_max)^2)`` (:mod:`rgcrl_trl.objectives.action_penalty`).
@@ -41,6 +43,7 @@ from rgcrl_trl.models import (GoalConditionedActorNet, GoalConditionedCriticNet,
 from rgcrl_trl.safety import check_finite
 
 from .action_penalty import action_l2_penalty, check_action_l2
+from .bounded_target import BoundedTD0Estimator
 
 __all__ = ["GoalConditionedTD3Loss"]
 
@@ -185,6 +188,8 @@ class GoalConditionedTD3Loss(TD3Loss):
             not_terminated = (~tensordict.get(next_key(keys.terminated))).squeeze(-1).float()
             target = (tensordict.get(next_key(keys.reward)).squeeze(-1)
                       + self.value_estimator.gamma * not_terminated * next_q)   # Eq. 15
+            if isinstance(self.value_estimator, BoundedTD0Estimator):           # clip_target
+                target = self.value_estimator.bound(target)
         obs, goal = self.normalize(tensordict.get(self.obs_key), tensordict.get(self.goal_key))
         current = self.q_values(obs, goal, action)                               # [Z, B]
         loss = distance_loss(current, target.expand_as(current),
