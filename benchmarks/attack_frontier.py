@@ -38,7 +38,7 @@ from tensordict.nn import TensorDictModule
 
 from rgcrl_trl.attacks import make_attack
 from rgcrl_trl.attacks.measure import collect_states
-from rgcrl_trl.checkpointing import load_policy
+from rgcrl_trl.policy_loading import load_policy
 from rgcrl_trl.attacks.vertex import VertexAttack
 from rgcrl_trl.config import load_config
 from rgcrl_trl.envs import make_env

@@ -26,7 +26,7 @@ from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 from rgcrl_trl.attacks.learned import (ADVERSARY_REWARDS, OUTPUT_MAPS, AdversaryMDP,
                                       AdversaryReward)
 from rgcrl_trl.attacks.perturbation import PerturbationSet
-from rgcrl_trl.checkpointing import load_policy
+from rgcrl_trl.policy_loading import load_policy
 from rgcrl_trl.config import ConfigError, load_config, validate
 from rgcrl_trl.envs import goal_reward_fn, make_env
 from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss

@@ -1,7 +1,7 @@
 """Model testing (paper, Sec. IV-B-3, Fig. 4): the command line, and the public names.
 
 The pieces live in one module each: test episodes clean and under attack
-(:mod:`rgcrl_trl.rollouts`), loading a saved model (:mod:`rgcrl_trl.checkpointing`), the
+(:mod:`rgcrl_trl.rollouts`), loading a saved model (:mod:`rgcrl_trl.policy_loading`), the
 ``attack`` config section to an attack (:mod:`rgcrl_trl.attacks.config`) and Table II's
 protocol for one model (:mod:`rgcrl_trl.protocol`); they are re-exported here.
 
@@ -41,8 +41,8 @@ from pathlib import Path
 import torch
 
 from rgcrl_trl.attacks.config import MIXED_KEYS, attack_from_config, scaled_budget  # noqa: F401
-from rgcrl_trl.checkpointing import atomic_write_json
-from rgcrl_trl.checkpointing import load_agent, load_policy  # noqa: F401
+from rgcrl_trl.run_files import atomic_write_json
+from rgcrl_trl.policy_loading import load_agent, load_policy  # noqa: F401
 from rgcrl_trl.protocol import (CLEAN_NAMES, DEFAULT_SEED, attack_names,  # noqa: F401
                                 attacked_at, evaluate_checkpoint, is_attack_name, parse_scales,
                                 summarize)

@@ -6,7 +6,7 @@
 A policy file holds only what acting needs: the actor's and the input normaliser's state
 dicts, the run's config (task, method sections, attack budget), the commit that trained it,
 its env steps, where its replay buffer was dropped if it was (a run resumed from a portable
-state, ``rgcrl_trl.checkpointing``) and, when given, the Table II figures of its evaluation.
+state, ``rgcrl_trl.resume``) and, when given, the Table II figures of its evaluation.
 No optimiser, critic or replay state: tens of kB to a few hundred, not the checkpoint's
 megabytes.
 
@@ -25,8 +25,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from rgcrl_trl.checkpointing import (CHECKPOINT_FILE, CHECKPOINT_FORMAT, REPLAY_DROPPED,
-                                     atomic_torch_save, load_policy_weights)
+from rgcrl_trl.policy_loading import load_policy_weights
+from rgcrl_trl.run_files import (CHECKPOINT_FILE, CHECKPOINT_FORMAT, REPLAY_DROPPED,
+                                 atomic_torch_save)
 from rgcrl_trl.protocol import attacked_at
 
 __all__ = ["export_policy", "code_commit", "policy_summary", "write_index"]
@@ -135,7 +136,7 @@ with your checkout's code, without training: `python -m rgcrl_trl.sweep --polici
 
 def write_index(models_dir: str | Path) -> Path:
     """``<models_dir>/README.md``: one row per policy file under ``models_dir``."""
-    from rgcrl_trl.checkpointing import load_checkpoint
+    from rgcrl_trl.run_files import load_checkpoint
 
     root = Path(models_dir)
     rows = []

@@ -14,8 +14,6 @@ from torchrl.collectors import Collector
 from torchrl.envs import GymWrapper
 from torchrl.trainers import TargetNetUpdaterHook, Trainer
 
-from rgcrl_trl.checkpointing import (CHECKPOINT_FILE, STATE_FILE, STOPPED, RunState,
-                                    lock_run_dir, release_run_locks, saved_wandb_id)
 from rgcrl_trl.collection import OverlappedCollector
 from rgcrl_trl.config import ConfigError
 from rgcrl_trl.envs import goal_reward_fn, make_env
@@ -23,6 +21,8 @@ from rgcrl_trl.attacks.config import make_mixed_attack  # noqa: F401 (recipes' i
 from rgcrl_trl.rollouts import evaluate_policy, evaluate_under_attack
 from rgcrl_trl.her import make_her_replay_buffer
 from rgcrl_trl.logger import cfg_to_dict, make_logger
+from rgcrl_trl.resume import STOPPED, RunState, saved_wandb_id
+from rgcrl_trl.run_files import CHECKPOINT_FILE, STATE_FILE, lock_run_dir, release_run_locks
 from rgcrl_trl.training import (EpisodeReplay, EpochEvaluation, FinalArtifacts, NormalizerHook,
                                 ReplayRefill, TrainLog)
 from rgcrl_trl.safety import NonFiniteGuard, find_optimizers

@@ -18,7 +18,7 @@ import torch
 
 from rgcrl_trl.attacks import ATTACKS
 from rgcrl_trl.attacks.config import LEARNED_PREFIX, attack_from_config, scaled_budget
-from rgcrl_trl.checkpointing import load_agent, load_policy
+from rgcrl_trl.policy_loading import load_agent, load_policy
 from rgcrl_trl.envs import make_env
 from rgcrl_trl.rollouts import evaluate_policy, evaluate_under_attack
 

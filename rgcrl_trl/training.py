@@ -31,8 +31,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase
 
-from rgcrl_trl.checkpointing import (CHECKPOINT_FORMAT, REPLAY_DROPPED, STATE_FILE,  # noqa: F401
-                                     atomic_torch_save, atomic_write_json, load_checkpoint)
+from rgcrl_trl.run_files import (CHECKPOINT_FORMAT, REPLAY_DROPPED, STATE_FILE, atomic_torch_save,
+                                 atomic_write_json)
 from rgcrl_trl.logger import cfg_to_dict  # noqa: F401 (a public name here before)
 from rgcrl_trl.rollouts import evaluate_policy
 from rgcrl_trl.steppers import SummedLossStepper  # noqa: F401 (a public name here before)
@@ -115,7 +115,7 @@ class EpisodeReplay(ReplayBufferTrainer):
 
 
 class ReplayRefill(TrainerHookBase):
-    """After a resume from a portable state (:mod:`rgcrl_trl.checkpointing`: the replay
+    """After a resume from a portable state (:mod:`rgcrl_trl.resume`: the replay
     buffer was dropped), collect ``transitions`` env steps with the restored policy, its
     exploration included, before the learning steps go on (``replay.refill_transitions``).
 
@@ -319,7 +319,7 @@ class FinalArtifacts(TrainerHookBase):
         dropped = getattr(getattr(self.evaluation, "run_state", None), "replay_dropped", None)
         ckpt = {"format": CHECKPOINT_FORMAT, "config": self.config, "counters": counters,
                 "commit": self.commit,
-                # resumed from a portable state (rgcrl_trl.checkpointing): a release says so
+                # resumed from a portable state (rgcrl_trl.resume): a release says so
                 **({REPLAY_DROPPED: dropped} if dropped else {}),
                 **{name: m.state_dict() for name, m in self.modules.items()}}
         atomic_torch_save(ckpt, self.run_dir / "checkpoint.pt")

@@ -266,7 +266,7 @@ def record_video(checkpoints, path, *, attack: str = "mixed", attack_cfg=None,
     (``models/<task>/<method>_s<seed>.pt``, read with ``weights_only=True``), all of one task;
     ``attack_cfg`` replaces their own ``attack`` sections; ``labels`` default to each
     checkpoint's method."""
-    from rgcrl_trl.checkpointing import load_policy
+    from rgcrl_trl.policy_loading import load_policy
 
     check_video_path(path)
     _check_attack(attack)

@@ -67,7 +67,7 @@ def command(path: Path, seed: int, attack: str, episodes: int, json_out: Path,
 def adversary_scale(path: Path) -> float:
     """The budget multiple a learned adversary was trained at (its ``adversary.budget_scale``):
     it is tested at that budget."""
-    from rgcrl_trl.checkpointing import load_policy_weights
+    from rgcrl_trl.policy_loading import load_policy_weights
 
     return float(load_policy_weights(path)["config"]["adversary"]["budget_scale"])
 

@@ -102,7 +102,7 @@ def main() -> int:
             break
     total_s = time.time() - t_start
 
-    from rgcrl_trl.checkpointing import load_checkpoint
+    from rgcrl_trl.run_files import load_checkpoint
     summary = json.loads((run_dir / "summary.json").read_text())
     ckpt = load_checkpoint(run_dir / "checkpoint.pt")
     total = summary["config"]["collector"]["epochs"] * summary["config"]["collector"][
@@ -136,7 +136,7 @@ def main() -> int:
 
 
 def _saved_steps(path: Path) -> int:
-    from rgcrl_trl.checkpointing import load_checkpoint
+    from rgcrl_trl.run_files import load_checkpoint
     return int(load_checkpoint(path, kind="state")["trainer"]["state"]["collected_frames"])
 
 

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def goal_shift(path: str, episodes: int, env_seed: int, seed: int = 0) -> dict[str, torch.Tensor]:
     from rgcrl_trl.attacks import make_attack
-    from rgcrl_trl.checkpointing import load_policy
+    from rgcrl_trl.policy_loading import load_policy
     from rgcrl_trl.config import load_config
     from rgcrl_trl.envs import make_env
 

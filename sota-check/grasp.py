@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT / "sota-check"))
 from saturation import add_policy_arguments, policy_rows  # noqa: E402  (which policies; --json)
 
 from rgcrl_trl.envs import make_env  # noqa: E402
-from rgcrl_trl.checkpointing import load_policy_weights  # noqa: E402
+from rgcrl_trl.policy_loading import load_policy_weights  # noqa: E402
 from rgcrl_trl.evaluate import load_policy  # noqa: E402
 from rgcrl_trl.sweep import DEFAULT_EVAL_SEED  # noqa: E402  (test env of seed s: + s)
 

@@ -5,7 +5,7 @@ import torch
 from torchrl.objectives import DDPGLoss
 
 from golden_learning_steps import batch
-from rgcrl_trl.checkpointing import config_differences
+from rgcrl_trl.resume import config_differences
 from rgcrl_trl.config import ConfigError, load_config, validate
 from rgcrl_trl.envs import make_env
 from rgcrl_trl.models import make_actor_critic

@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from rgcrl_trl.checkpointing import DamagedFileError, atomic_torch_save, load_checkpoint
+from rgcrl_trl.run_files import DamagedFileError, atomic_torch_save, load_checkpoint
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_recipes import TINY, load_recipe  # noqa: E402

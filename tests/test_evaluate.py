@@ -12,8 +12,9 @@ from rgcrl_trl.envs import make_env
 from rgcrl_trl.evaluate import (attack_from_config, attacked_at, evaluate_checkpoint,
                                 evaluate_policy, evaluate_under_attack, load_policy, main,
                                 parse_scales)
+from rgcrl_trl.logger import cfg_to_dict
 from rgcrl_trl.models import make_actor_critic
-from rgcrl_trl.training import CHECKPOINT_FORMAT, cfg_to_dict
+from rgcrl_trl.run_files import CHECKPOINT_FORMAT
 
 ROOT = Path(__file__).resolve().parents[1]
 ATTACK_CFG = cfg_to_dict(load_config(ROOT / "recipes" / "config_td3_her.yaml", []).attack)
@@ -177,7 +178,8 @@ def test_a_runs_state_pt_is_evaluated_like_its_checkpoint(tmp_path):
     sys.path.insert(0, str(Path(__file__).parent))
     from test_recipes import TINY, load_recipe
 
-    from rgcrl_trl.checkpointing import load_checkpoint, load_policy_weights
+    from rgcrl_trl.policy_loading import load_policy_weights
+    from rgcrl_trl.run_files import load_checkpoint
     from rgcrl_trl.evaluate import load_policy
 
     load_recipe("rgcrl").main([*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}",
@@ -247,7 +249,7 @@ def test_released_policy_loads_and_acts_like_its_checkpoint(tmp_path, method):
     """models/<task>/<method>_s<seed>.pt: actor + normaliser + config + commit, small, loaded by
     load_policy (weights_only) to the same actions as the checkpoint it came from."""
     from rgcrl_trl.export import export_policy
-    from rgcrl_trl.checkpointing import load_agent as load_with_critic
+    from rgcrl_trl.policy_loading import load_agent as load_with_critic
 
     ckpt = _tiny_checkpoint(tmp_path, method)
     recorded = torch.load(ckpt, weights_only=True)["commit"]  # recipes record their code

@@ -7,7 +7,8 @@ import json
 import pytest
 import torch
 
-from rgcrl_trl.checkpointing import RunState, load_checkpoint
+from rgcrl_trl.resume import RunState
+from rgcrl_trl.run_files import load_checkpoint
 from test_recipes import assert_final_is_what_the_policy_scores, load_recipe
 
 RUN = ["collector.epochs=2", "collector.episodes_per_epoch=1", "collector.learning_steps=3",

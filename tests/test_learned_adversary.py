@@ -191,7 +191,7 @@ def test_the_divergence_reward_is_the_failure_plus_the_victims_eq4_divergence():
 def test_adversary_recipe_trains_and_its_policy_attacks(tmp_path):
     """A tiny victim, a tiny adversary run, then the Table II protocol under learned:<path>:
     the learned attack stays in the budget and reports success and f."""
-    from rgcrl_trl.checkpointing import load_policy
+    from rgcrl_trl.policy_loading import load_policy
     from rgcrl_trl.protocol import evaluate_checkpoint
 
     recipe("td3_her").main([*TINY, f"logger.out_dir={tmp_path}", "logger.exp_name=victim"])
@@ -249,7 +249,7 @@ def test_a_sharpened_adversary_is_tested_with_its_own_map(tmp_path):
     (a released adversary of before the field used "project")."""
     from pathlib import Path
     from rgcrl_trl.attacks.config import attack_from_config
-    from rgcrl_trl.checkpointing import load_policy
+    from rgcrl_trl.policy_loading import load_policy
     root = Path(__file__).resolve().parents[1]
     victim = root / "models" / "Reach" / "td3_her_s0.pt"
     recipe("adversary").main([*TINY, f"adversary.victim={victim}", "adversary.output_map=sharpen",
@@ -275,7 +275,7 @@ def test_a_director_adversary_trains_and_attacks_at_the_vertices(tmp_path):
     balls (one coordinate per ball at the full radius)."""
     from pathlib import Path
     from rgcrl_trl.attacks.config import attack_from_config
-    from rgcrl_trl.checkpointing import load_policy
+    from rgcrl_trl.policy_loading import load_policy
     victim = Path(__file__).resolve().parents[1] / "models" / "Reach" / "td3_her_s0.pt"
     recipe("adversary").main([*TINY, f"adversary.victim={victim}", "adversary.output_map=director",
                               "adversary.reward=divergence", f"logger.out_dir={tmp_path}",

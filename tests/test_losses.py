@@ -138,7 +138,7 @@ def test_rgcac_stepper_attacks_only_the_batches_of_actor_steps(env):
 def test_a_checkpoint_of_b556c9a_loads_and_acts_the_same():
     """A recipe checkpoint written at b556c9a (tests/data, trimmed to the policy and loss):
     load_policy gives the same actions, and its loss state loads strictly into RGCACLoss."""
-    from rgcrl_trl.checkpointing import load_checkpoint
+    from rgcrl_trl.run_files import load_checkpoint
     from rgcrl_trl.evaluate import load_policy
 
     path = GOLDEN.parent / "rgcrl_reach_checkpoint_b556c9a.pt"

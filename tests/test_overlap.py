@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from rgcrl_trl.checkpointing import load_checkpoint
+from rgcrl_trl.run_files import load_checkpoint
 from rgcrl_trl.collection import OverlappedCollector
 from rgcrl_trl.config import ConfigError
 from rgcrl_trl.envs import make_env

@@ -11,7 +11,7 @@ from omegaconf import OmegaConf
 from rgcrl_trl.envs import make_env
 from rgcrl_trl.evaluate import evaluate_policy, load_policy
 from rgcrl_trl.pipeline import attacked_eval, eval_seed
-from rgcrl_trl.training import load_checkpoint
+from rgcrl_trl.run_files import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["collector.epochs=2", "collector.episodes_per_epoch=2", "collector.learning_steps=3",
@@ -68,7 +68,7 @@ def test_recipe_runs_and_writes_artifacts(recipe, tmp_path):
     assert cfg["env"]["task"] == "Reach"
     assert torch.equal(actor.state_dict()["module.mlp.0.weight"],
                        ckpt["loss"]["actor_network_params.module.mlp.0.weight"])
-    from rgcrl_trl.checkpointing import load_agent
+    from rgcrl_trl.policy_loading import load_agent
     _, critic, _, _ = load_agent(run / "checkpoint.pt")  # the critic attack's critic
     key = "value_network_params" if recipe == "rddpg_her" else "qvalue_network_params"
     w = ckpt["loss"][f"{key}.module.mlp.0.weight"]

@@ -13,7 +13,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from rgcrl_trl.checkpointing import atomic_torch_save, atomic_write_json, load_checkpoint
+from rgcrl_trl.run_files import atomic_torch_save, atomic_write_json, load_checkpoint
 from rgcrl_trl.config import ConfigError, load_config, validate, validate_rgcrl
 from rgcrl_trl.safety import NonFiniteError, NonFiniteGuard
 
@@ -329,7 +329,7 @@ def test_state_holds_only_the_filled_episodes(tmp_path):
 
 
 def test_old_state_layout_is_migrated_and_unknown_gaps_are_named():
-    from rgcrl_trl.checkpointing import migrate_trainer_state
+    from rgcrl_trl.resume import migrate_trainer_state
 
     trainer = SimpleNamespace(_modules={"optimization_stepper": None})
     lam = {"state": {}, "param_groups": [{"lr": 1e-3}]}
@@ -350,7 +350,7 @@ def test_old_state_layout_is_migrated_and_unknown_gaps_are_named():
 def test_a_run_resumes_under_another_out_dir_but_not_with_other_settings():
     """The run is found by its directory: relative or absolute, moved or restored elsewhere,
     ``logger.out_dir`` may change on resume; a training setting may not."""
-    from rgcrl_trl.checkpointing import config_differences
+    from rgcrl_trl.resume import config_differences
 
     saved = {"logger": {"out_dir": "/old/machine/runs"}, "optim": {"lr_actor": 1e-3}}
     assert config_differences(saved, {"logger": {"out_dir": "runs"}, "optim": {"lr_actor": 1e-3}}) == []
@@ -360,11 +360,11 @@ def test_a_run_resumes_under_another_out_dir_but_not_with_other_settings():
 
 @pytest.mark.slow
 def test_a_run_trained_by_another_process_is_refused_until_it_dies(tmp_path):
-    from rgcrl_trl.checkpointing import lock_run_dir, release_run_locks
+    from rgcrl_trl.run_files import lock_run_dir, release_run_locks
 
     run = tmp_path / "run"
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from rgcrl_trl.checkpointing import "
+        [sys.executable, "-c", "import sys, time; from rgcrl_trl.run_files import "
          "lock_run_dir; lock_run_dir(sys.argv[1]); print('held', flush=True); time.sleep(60)",
          str(run)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:
@@ -382,7 +382,7 @@ def test_a_run_trained_by_another_process_is_refused_until_it_dies(tmp_path):
 
 
 def test_a_config_saved_before_a_field_was_added_resumes_at_its_old_behaviour():
-    from rgcrl_trl.checkpointing import config_differences
+    from rgcrl_trl.resume import config_differences
 
     saved = {"rgcac": {"beta": 0.015}}
     assert config_differences(saved, {"rgcac": {"beta": 0.015, "train_attack": "mixed"}}) == []
@@ -397,7 +397,8 @@ def test_a_portable_state_resumes_without_its_replay_buffer_and_says_so(tmp_path
     weights and counters, resumes a run on a "new machine" (its out dir gone) from an empty
     buffer, and the drop reaches the resumed run's state.pt and summary.json. A run with a
     state.pt of its own is never overwritten."""
-    from rgcrl_trl.checkpointing import REPLAY_DROPPED, without_replay
+    from rgcrl_trl.resume import without_replay
+    from rgcrl_trl.run_files import REPLAY_DROPPED
     from rgcrl_trl.sweep import main as sweep
 
     recipe = load_recipe("td3_her")
@@ -453,7 +454,8 @@ def test_a_run_resumed_without_its_buffer_refills_it_before_learning_again(tmp_p
     """replay.refill_transitions: after a resume from a portable state the restored policy
     collects that many transitions before the learning steps go on; where learning resumed is
     recorded with the drop; a run that kept its buffer learns after every episode."""
-    from rgcrl_trl.checkpointing import REPLAY_DROPPED, save_portable_state
+    from rgcrl_trl.resume import save_portable_state
+    from rgcrl_trl.run_files import REPLAY_DROPPED
 
     recipe = load_recipe("td3_her")
     run = tmp_path / "run"

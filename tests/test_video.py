@@ -119,7 +119,7 @@ def test_final_video_of_a_run_config(actor, tmp_path):
 
 
 def test_runs_saved_before_the_video_and_surrogate_fields_still_resume():
-    from rgcrl_trl.checkpointing import config_differences
+    from rgcrl_trl.resume import config_differences
     saved = {"logger": {"backend": "wandb"}, "attack": {"ucb_beta": 2.0}}
     now = {"logger": {"backend": "wandb", "video": True},
            "attack": {"ucb_beta": 2.0, "blackbox_surrogate": "closed_form"}}

@@ -305,7 +305,7 @@ def load_adversary(path):
     ``state.pt``), read with ``weights_only=True``."""
     from torchrl.envs import TransformedEnv
 
-    from rgcrl_trl.checkpointing import load_policy, load_policy_weights
+    from rgcrl_trl.policy_loading import load_policy, load_policy_weights
     from rgcrl_trl.envs import make_env
 
     cfg = load_policy_weights(path)["config"]

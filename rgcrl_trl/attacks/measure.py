@@ -26,7 +26,7 @@ from collections.abc import Mapping
 import torch
 from tensordict import TensorDictBase
 
-from rgcrl_trl.checkpointing import load_agent
+from rgcrl_trl.policy_loading import load_agent
 
 from .base import Attack
 from .factory import make_attack
@@ -124,7 +124,7 @@ def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(prog="python -m rgcrl_trl.attacks.measure",
                                 description=__doc__.split("\n")[0])
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--checkpoint", help="recipe checkpoint (rgcrl_trl.checkpointing.load_agent)")
+    src.add_argument("--checkpoint", help="recipe checkpoint (rgcrl_trl.policy_loading.load_agent)")
     src.add_argument("--random-policy", action="store_true",
                      help="freshly initialised actor/critic, normaliser fitted on the states")
     p.add_argument("--task", default="Reach")

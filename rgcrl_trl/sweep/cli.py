@@ -8,7 +8,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from rgcrl_trl.checkpointing import STOPPED
+from rgcrl_trl.resume import STOPPED
 
 from .execute import execute_local, execute_ray
 from .merge import merge_reports

@@ -25,7 +25,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from rgcrl_trl.checkpointing import STATE_FILE
+from rgcrl_trl.run_files import STATE_FILE
 
 ROOT = Path(__file__).resolve().parents[2]  # the checkout: rgcrl_trl/sweep/planning.py
 RECIPES = ROOT / "recipes"
@@ -86,7 +86,7 @@ def _train_command(method: str, task: str, seed: int, out, overrides: Sequence[s
     The one place that says how a run is trained; ``overrides`` (``key=value``) come last.
     """
     run = Run(method, task, seed, Path(out))
-    # a killed or stopped run continues from its state.pt (rgcrl_trl.checkpointing)
+    # a killed or stopped run continues from its state.pt (rgcrl_trl.resume)
     resume = ["resume=true"] if (run.dir / STATE_FILE).is_file() else []
     return [sys.executable, str(recipe_path(method)), f"env.task={task}", f"env.seed={seed}",
             f"logger.out_dir={Path(out).resolve()}", f"logger.exp_name={run.name}",

@@ -5,7 +5,7 @@ A ``state.pt`` holds its run's whole replay buffer (~230 bytes per stored env st
 100 MB for a Push run), so it stays on the machine that trained it, and is lost if that
 machine does not come back. ``--save-portable DIR`` writes ``DIR/<method>_<task>_s<seed>.pt``
 for every run of the grid that has a ``state.pt`` and has not finished: the state less its
-replay buffer (:func:`rgcrl_trl.checkpointing.without_replay`), a few MB, small enough to
+replay buffer (:func:`rgcrl_trl.resume.without_replay`), a few MB, small enough to
 commit. On a new machine ``--restore-portable DIR`` puts each one back as its run's
 ``state.pt``, and the usual sweep command resumes it, from an empty buffer that it refills
 before it learns again (``replay.refill_transitions``; the drop is recorded in the run's
@@ -17,8 +17,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 
-from rgcrl_trl.checkpointing import (STATE_FILE, atomic_torch_save, load_checkpoint,
-                                    save_portable_state)
+from rgcrl_trl.resume import save_portable_state
+from rgcrl_trl.run_files import STATE_FILE, atomic_torch_save, load_checkpoint
 
 from .planning import Run, is_trained
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from rgcrl_trl.checkpointing import atomic_open
+from rgcrl_trl.run_files import atomic_open
 
 from .planning import EvalSettings, Run, is_evaluated, is_trained
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterable, Sequence
 
-from rgcrl_trl.checkpointing import STATE_FILE
+from rgcrl_trl.run_files import STATE_FILE
 
 from .planning import RECIPES, EvalSettings, Run, _read_json, is_evaluated, is_trained
 

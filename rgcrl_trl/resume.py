@@ -1,4 +1,4 @@
-"""Checkpoint and resume: the files a run leaves in ``<out_dir>/<exp_name>/``.
+"""Resuming a run: its ``state.pt``, the configs it may resume under, and its portable copy.
 
 * ``state.pt`` — everything a killed run needs to continue (:class:`RunState`): the trainer's
   state (networks, target networks, the loss's ``log_lambda``, the collector, the replay
@@ -8,7 +8,10 @@
   ``checkpoint.every_epochs`` epochs and when a run is stopped by SIGINT / SIGTERM; a run
   restarted with ``resume=true`` continues from it, and repeats the uninterrupted run exactly
   on CPU (tested).
-* ``checkpoint.pt`` — the final state dicts (for evaluation), written once a run completes.
+* the config: a run resumes only under the config it was saved with, but for
+  :data:`RESUMABLE_OVERRIDES` and the :data:`ADDED_FIELDS` at their old behaviour
+  (:func:`config_differences`); a trainer section in an older layout is brought to the
+  current one (:func:`migrate_trainer_state`).
 * a *portable state* (:func:`without_replay`, :func:`save_portable_state`) — a ``state.pt``
   less its replay buffer, a few MB instead of ~230 bytes per stored env step, small enough to
   carry off a machine that may not come back (e.g. committed). A run resumed from it goes on
@@ -18,31 +21,23 @@
   recorded (``"replay_dropped"``), announced on resume, carried into later ``state.pt`` s and
   written into ``summary.json``.
 
-Every file is written to ``<name>.tmp``, fsynced, then renamed over the old one, so a kill
-during a write leaves the previous file intact; every file is read with
-``torch.load(weights_only=True)``, so loading never executes code from it.
+Files are written and read as :mod:`rgcrl_trl.run_files` says (atomically;
+``torch.load(weights_only=True)``).
 """
 from __future__ import annotations
 
-import contextlib
-import json
-import os
 import time
 from pathlib import Path
-from typing import Any
 
 import torch
 from torchrl.trainers import Trainer, TrainerHookBase
 
+from rgcrl_trl.run_files import (CHECKPOINT_FILE, CHECKPOINT_FORMAT, REPLAY_DROPPED, STATE_FILE,
+                                 atomic_torch_save, load_checkpoint)
 from rgcrl_trl.trainer_access import registered_modules, stop_requested
 
-CHECKPOINT_FORMAT = 1
-STATE_FILE = "state.pt"
 #: exit status of a recipe (and of the sweep) whose run a signal stopped, state.pt written
 STOPPED = 3
-CHECKPOINT_FILE = "checkpoint.pt"
-#: key of a state.pt (and summary.json) listing where its run's replay buffer was dropped
-REPLAY_DROPPED = "replay_dropped"
 #: fields a resumed run may change; any other difference from the saved config is refused
 #: (``logger.out_dir``: the run is found by its directory, so a run directory moved, or
 #: restored on another machine under another path, resumes from where it is now)
@@ -50,144 +45,6 @@ RESUMABLE_OVERRIDES = ("resume", "threads", "logger.progress_bar", "logger.out_d
                        "logger.video", "collector.epochs", "eval.final_episodes",
                        "checkpoint.every_epochs", "checkpoint.keep_state",
                        "replay.refill_transitions")
-
-
-@contextlib.contextmanager
-def atomic_open(path: str | Path):
-    """A binary file handle on ``path.tmp``; on success fsync, then rename to ``path``: a reader
-    never sees a partial file (on failure the tmp file is removed)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def atomic_torch_save(obj: Any, path: str | Path) -> None:
-    """``torch.save`` through :func:`atomic_open`."""
-    with atomic_open(path) as fh:
-        torch.save(obj, fh)
-
-
-def atomic_write_json(obj: Any, path: str | Path, indent: int = 2) -> None:
-    """``json.dumps`` through :func:`atomic_open` (numbers of numpy/torch as floats)."""
-    with atomic_open(path) as fh:
-        fh.write(json.dumps(obj, indent=indent, default=float).encode())
-
-
-class DamagedFileError(ValueError):
-    """A file that is not a whole ``torch.save`` file (empty, cut short, a broken zip archive,
-    as opposed to one holding an object ``weights_only`` refuses); the message says what to do."""
-
-
-def load_checkpoint(path: str | Path, kind: str | None = "checkpoint") -> dict:
-    """Load a ``checkpoint.pt`` (or, ``kind="state"``, a ``state.pt``; ``kind="policy"``, a
-    released policy of :mod:`rgcrl_trl.export`; ``kind=None``: any) with
-    ``weights_only=True``: never executes code from the file."""
-    path = Path(path)
-    what = kind or "checkpoint"
-    if not path.is_file():
-        raise FileNotFoundError(f"{what} not found: {str(path)!r}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # pickle.UnpicklingError and friends
-        reason = (str(err).strip().splitlines() or [type(err).__name__])[0].split(". ")[0]
-        if isinstance(err, EOFError) or "PytorchStreamReader" in str(err):
-            raise DamagedFileError(
-                f"{str(path)!r} is damaged (truncated?): delete it to start over, or restore "
-                f"it from a copy ({reason})") from None
-        raise ValueError(
-            f"refusing to load {str(path)!r}: it is not a plain-weights {what} ({reason})"
-        ) from None
-    kinds = ("checkpoint", "state", "policy") if kind is None else (kind,)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT \
-            or ckpt.get("kind", "checkpoint") not in kinds:
-        raise ValueError(f"{str(path)!r} is not an rgcrl-trl {' or '.join(kinds)} "
-                         f"(format {CHECKPOINT_FORMAT})")
-    return ckpt
-
-
-def load_policy_weights(path: str | Path) -> dict:
-    """``{"config", "actor", "normalizer", "loss", "env_steps"}``: the state dicts of a run's
-    networks and the env steps it was trained for (and ``"replay_dropped"`` where its replay
-    buffer was dropped on the way), from its final ``checkpoint.pt``, from a
-    released policy (no ``"loss"``) or from the ``state.pt`` of a run in progress or stopped
-    (the networks as they are at that point: ``trainer.loss_module`` holds the actor's weights
-    under ``actor_network_params.``). Read with ``weights_only=True``."""
-    ckpt = load_checkpoint(path, kind=None)
-    if ckpt.get("kind") == "policy":   # a released policy: actor and normaliser only
-        return ckpt
-    if ckpt.get("kind") != "state":    # a final checkpoint.pt: its counters hold the steps
-        return {**ckpt, "env_steps": ckpt.get("counters", {}).get("collected_frames")}
-    trainer = ckpt["trainer"]
-    loss = trainer["loss_module"]
-    prefix = "actor_network_params."
-    actor = {k[len(prefix):]: v for k, v in loss.items() if k.startswith(prefix)}
-    if not actor:
-        raise ValueError(f"{str(path)!r}: its loss module holds no actor_network_params")
-    return {"config": ckpt["config"], "actor": actor,
-            "normalizer": trainer.get("normalizer", {}), "loss": loss,
-            "env_steps": int(trainer["state"]["collected_frames"]),
-            **({REPLAY_DROPPED: ckpt[REPLAY_DROPPED]} if ckpt.get(REPLAY_DROPPED) else {})}
-
-
-def load_policy(path, env=None):
-    """Rebuild the deterministic actor of a recipe checkpoint: ``(actor, normalizer, config)``.
-
-    ``path`` is a finished run's ``checkpoint.pt`` or the ``state.pt`` of a run in progress or
-    stopped (its current networks), read with ``weights_only=True``. ``env`` (for the specs)
-    defaults to ``make_env(config["env"]["task"])``.
-    """
-    from rgcrl_trl.envs import make_env
-    from rgcrl_trl.models import make_actor_critic
-
-    ckpt = load_policy_weights(path)
-    cfg = ckpt["config"]
-    if env is None:
-        env = make_env(cfg["env"]["task"], max_episode_steps=cfg["env"]["episode_steps"])
-    actor, _, normalizer = make_actor_critic(env)
-    if "sac" in cfg:  # SAC-HER: a stochastic actor, evaluated in its deterministic mode
-        from rgcrl_trl.models import make_sac_actor
-        actor = make_sac_actor(env, normalizer)
-    actor.load_state_dict(ckpt["actor"])
-    if normalizer is not None:
-        normalizer.load_state_dict(ckpt["normalizer"])
-    return actor, normalizer, cfg
-
-
-def load_agent(path, env=None):
-    """``(actor, critic, normalizer, config)`` of a recipe checkpoint or a run's ``state.pt``
-    (``weights_only=True``): :func:`load_policy`'s actor and normaliser, and the first of the
-    loss's twin critics (DDPG's only critic), which the critic attack needs.
-    """
-    from rgcrl_trl.envs import make_env
-    from rgcrl_trl.models import make_actor_critic
-
-    weights = load_policy_weights(path)
-    if "loss" not in weights:
-        raise ValueError(f"{str(path)!r} is a released policy: it holds no critic (the "
-                         f"critic attack needs the run's checkpoint.pt or state.pt)")
-    cfg = weights["config"]
-    if env is None:
-        env = make_env(cfg["env"]["task"], max_episode_steps=cfg["env"]["episode_steps"])
-    actor, normalizer, cfg = load_policy(path, env)
-    _, critic, _ = make_actor_critic(env)
-    critic.module.__dict__["normalizer"] = normalizer  # share the loaded statistics
-    loss_state = weights["loss"]
-    prefix = "qvalue_network_params."  # TD3 / RGCAC / SAC: twin critics stacked on dim 0
-    critic_state = {k[len(prefix):]: v[0] for k, v in loss_state.items() if k.startswith(prefix)}
-    if not critic_state:  # DDPG (RDDPG-HER): one critic
-        prefix = "value_network_params."
-        critic_state = {k[len(prefix):]: v for k, v in loss_state.items() if k.startswith(prefix)}
-    critic.load_state_dict(critic_state)
-    return actor, critic, normalizer, cfg
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -218,14 +75,16 @@ def config_differences(saved: dict, current: dict) -> list[str]:
 
 
 def migrate_trainer_state(saved: dict, trainer: Trainer) -> dict:
-    """Bring a ``state.pt`` trainer section written by an older rgcrl-trl to today's layout.
+    """The ``state.pt`` trainer section ``saved`` in the layout ``trainer`` reads.
 
-    Known change: in the older layout the dual step of Eq. 26 is a ``dual_variable_step``
-    Trainer hook with its own optimiser state, and the loss-side attack an
-    ``optim_batch_op0`` hook with a call counter; today both live in the RGCAC stepper
-    (``optimizer_lambda``; the counter is the stepper's ``update_counter``).
-    Anything else missing is reported by name rather than as a ``KeyError`` from inside
-    torchrl.
+    Migrates one older layout of format 1, the *hook layout*: the dual step of Eq. 26 is a
+    Trainer hook saved as ``dual_variable_step`` (``{"optimizer": <lambda Adam state>}``) and
+    the loss-side attack a ``process_optim_batch`` hook saved as ``optim_batch_op0`` (a call
+    counter). In the current layout both are parts of the RGCAC stepper: the Adam state moves
+    to ``optimization_stepper["optimizer_lambda"]``, and the counter is dropped (the
+    stepper's ``update_counter`` counts the same steps). ``saved`` itself is not changed.
+    Any other section the trainer reads and ``saved`` lacks is reported by name rather than
+    as a ``KeyError`` from inside torchrl.
     """
     saved = dict(saved)
     # the keys Trainer.load_state_dict will read (without building a whole state dict)
@@ -236,7 +95,7 @@ def migrate_trainer_state(saved: dict, trainer: Trainer) -> dict:
         stepper = dict(stepper)
         stepper["optimizer_lambda"] = saved.pop("dual_variable_step")["optimizer"]
         saved["optimization_stepper"] = stepper
-        saved.pop("optim_batch_op0", None)   # LossSideAttack's counter: the stepper's own
+        saved.pop("optim_batch_op0", None)   # the attack hook's counter: the stepper's own
     missing = sorted(set(current) - set(saved))
     if missing:
         raise ValueError(f"this state.pt has no saved state for {missing} (it was written by a "
@@ -245,7 +104,8 @@ def migrate_trainer_state(saved: dict, trainer: Trainer) -> dict:
     return saved
 
 
-#: generators saved under an older name (RunState.restore): new name -> old name
+#: generators of the hook layout (:func:`migrate_trainer_state`), saved under the hook's name:
+#: current name -> name in that layout (read by RunState.restore)
 GENERATOR_ALIASES = {"stepper.attack": "optim_batch_op0.1"}
 
 
@@ -255,50 +115,6 @@ def saved_wandb_id(run_dir: str | Path) -> str | None:
     if not path.is_file():
         return None
     return load_checkpoint(path, kind="state").get("wandb_id")
-
-
-LOCK_FILE = ".lock"
-_HELD_LOCKS: dict[Path, int] = {}   # run-dir lock file -> fd, for this process
-
-
-def lock_run_dir(run_dir: str | Path) -> None:
-    """Hold an exclusive lock on ``run_dir/.lock`` for this process, so that two processes
-    never train (and write ``state.pt`` of) the same run.
-
-    ``flock`` locks are released by the OS when the process ends, however it ends (SIGKILL
-    included), so a killed run never leaves a stale lock. Taking it again in the process that
-    holds it is a no-op; :func:`release_run_locks` gives it back. Raises ``ConfigError``
-    naming the pid that holds it. A no-op where ``fcntl`` does not exist (Windows).
-    """
-    from rgcrl_trl.config import ConfigError
-
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not POSIX
-        return
-    path = (Path(run_dir) / LOCK_FILE).resolve()
-    if path in _HELD_LOCKS:
-        return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
-        os.close(fd)
-        raise ConfigError(f"{str(run_dir)!r} is being trained by another process (pid "
-                          f"{holder}); wait for it to end, or stop it (SIGTERM) and pass "
-                          f"resume=true") from None
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-    _HELD_LOCKS[path] = fd
-
-
-def release_run_locks() -> None:
-    """Give back every run-dir lock this process holds."""
-    while _HELD_LOCKS:
-        _, fd = _HELD_LOCKS.popitem()
-        os.close(fd)   # closing the descriptor releases its flock
 
 
 class RunState(TrainerHookBase):
