@@ -63,14 +63,14 @@ def main(overrides=None):
 
     # 7. trainer and hooks (sample + HER relabel before each step, target update after it)
     trainer = make_trainer(cfg, collector, loss, stepper, logger)
-    evaluation = register_standard_hooks(
+    run = register_standard_hooks(
         trainer, cfg, eval_env=eval_env, actor=actor, normalizer=normalizer, buffer=buffer,
         target_update=target_update, run_dir=run_dir, logger=logger,
         modules={"loss": loss, "stepper": stepper})
 
     # 8. train
     train(trainer)  # stops cleanly on SIGINT / SIGTERM (state.pt, resume=true)
-    return evaluation
+    return run
 
 
 if __name__ == "__main__":

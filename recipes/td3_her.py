@@ -51,14 +51,14 @@ def main(overrides=None):
 
     # 6. trainer and hooks
     trainer = make_trainer(cfg, collector, loss, stepper, logger)
-    evaluation = register_standard_hooks(
+    run = register_standard_hooks(
         trainer, cfg, eval_env=eval_env, actor=actor, normalizer=normalizer, buffer=buffer,
         target_update=target_update, run_dir=run_dir, logger=logger,
         modules={"loss": loss, "stepper": stepper})
 
     # 7. train
     train(trainer)  # stops cleanly on SIGINT / SIGTERM (state.pt, resume=true)
-    return evaluation
+    return run
 
 
 if __name__ == "__main__":

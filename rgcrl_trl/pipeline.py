@@ -7,6 +7,7 @@ trainer, standard hooks) is built here from the shared config sections.
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -209,6 +210,25 @@ def make_trainer(cfg, collector, loss, stepper, logger) -> Trainer:
                    progress_bar=cfg.logger.progress_bar, auto_log_optim_steps=False)
 
 
+@dataclass
+class TrainingRun:
+    """The hooks of one recipe run that its caller reads after training
+    (:func:`register_standard_hooks` builds them; a recipe's ``main`` returns this)."""
+
+    #: the per-epoch evaluation: its ``policy``, curve (``history``) and timings
+    evaluation: EpochEvaluation
+    #: ``state.pt``: saving, restoring, and where the replay buffer was dropped
+    run_state: RunState
+    #: ``checkpoint.pt`` and ``summary.json`` of a completed run
+    final_artifacts: FinalArtifacts
+
+    @property
+    def completed(self) -> bool:
+        """Whether the run trained all its env steps and wrote its final artifacts (``False``
+        for a run a signal stopped: it resumes from ``state.pt``)."""
+        return self.final_artifacts.completed
+
+
 def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer, target_update,
                             run_dir, logger, modules: dict, optim_batch_ops=()):
     """Normaliser, HER replay, (recipe-specific ``optim_batch_ops`` on each sampled batch, e.g.
@@ -217,7 +237,7 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
     ``attack`` section), non-finite checks (``optim.on_nonfinite``), ``state.pt`` every
     ``checkpoint.every_epochs`` epochs and on SIGINT/SIGTERM, and the final checkpoint +
     summary. With ``resume=true`` the run's ``state.pt`` is loaded here, after every module is
-    registered. Returns the :class:`EpochEvaluation`."""
+    registered. Returns the run's :class:`TrainingRun`."""
     T = cfg.env.episode_steps
     extra_eval = attacked_eval(cfg, eval_env, cfg.attack) if cfg.eval.attacked else None
     holders = [m for m in modules.values() if not isinstance(m, torch.nn.Module)]
@@ -275,29 +295,30 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
         counters=lambda: {"collected_frames": trainer.collected_frames,
                           "optim_steps": optim_count(trainer)},
         logger=logger, total_frames=total_frames(cfg), keep_state=cfg.checkpoint.keep_state,
+        drops=lambda: run_state.replay_dropped,
     )
     final.register(trainer)
-    evaluation.final_artifacts, evaluation.run_state = final, run_state
     if "stepper" in modules and "optimization_stepper" not in registered_modules(trainer):
         trainer.register_module("optimization_stepper", modules["stepper"])
     if cfg.resume:
         run_state.restore()
         print(f"[resume] {run_dir / STATE_FILE}: {trainer.collected_frames} of "
               f"{total_frames(cfg)} env steps done", flush=True)
-    return evaluation
+    return TrainingRun(evaluation, run_state, final)
 
 
 def cli(main, argv) -> int:
-    """A recipe's ``__main__``: exit 0 when the run completed, 3 when a signal stopped it
-    (resume with ``resume=true``), 2 with a one-line ``error: ...`` for a bad config."""
+    """A recipe's ``__main__``: ``main(argv)`` returns the :class:`TrainingRun`; exit 0 when
+    the run completed, 3 when a signal stopped it (resume with ``resume=true``), 2 with a
+    one-line ``error: ...`` for a bad config."""
     import sys
 
     try:
-        evaluation = main(argv)
+        run = main(argv)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    return 0 if evaluation.final_artifacts.completed else STOPPED
+    return 0 if run.completed else STOPPED
 
 
 def train(trainer) -> bool:

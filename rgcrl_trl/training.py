@@ -280,7 +280,9 @@ class FinalArtifacts(TrainerHookBase):
     ``summary.json`` (config, final and per-epoch metrics, timings) in ``run_dir``.
 
     ``modules`` maps names to objects with ``state_dict()`` (networks, loss, optimisers).
-    ``final_eval`` is called once after training for the final metrics.
+    ``final_eval`` is called once after training for the final metrics. ``drops`` returns
+    where the run's replay buffer was dropped (:attr:`rgcrl_trl.resume.RunState.replay_dropped`),
+    recorded in both files when there is any.
 
     Only a run that completed its ``total_frames`` (every collected episode went through its
     learning steps) writes them; a run stopped by a signal or an error writes nothing here
@@ -291,12 +293,14 @@ class FinalArtifacts(TrainerHookBase):
     def __init__(self, run_dir: str | Path, config: dict, modules: dict[str, Any],
                  evaluation: EpochEvaluation, final_eval: Callable[[], dict] | None = None,
                  counters: Callable[[], dict] | None = None, logger=None,
-                 total_frames: int | None = None, keep_state: bool = True):
+                 total_frames: int | None = None, keep_state: bool = True,
+                 drops: Callable[[], list] | None = None):
         self.run_dir = Path(run_dir)
         self.logger = logger
         self.config, self.modules, self.evaluation = config, modules, evaluation
         self.final_eval, self.counters = final_eval, counters
         self.total_frames, self.keep_state = total_frames, keep_state
+        self.drops = drops
         from rgcrl_trl.export import code_commit
         self.commit = code_commit()
         self.summary: dict | None = None
@@ -316,7 +320,7 @@ class FinalArtifacts(TrainerHookBase):
         final = self.final_eval() if self.final_eval is not None else {}
         final_eval_s = time.perf_counter() - t_final
         counters = self.counters() if self.counters is not None else {}
-        dropped = getattr(getattr(self.evaluation, "run_state", None), "replay_dropped", None)
+        dropped = self.drops() if self.drops is not None else None
         ckpt = {"format": CHECKPOINT_FORMAT, "config": self.config, "counters": counters,
                 "commit": self.commit,
                 # resumed from a portable state (rgcrl_trl.resume): a release says so

@@ -57,11 +57,11 @@ def test_a_run_stopped_after_its_first_epoch_resumes_to_the_same_weights(referen
     with monkeypatch.context() as m:
         m.setattr(RunState, "__call__", stop_after_first_save)
         stopped = recipe.main([*RUN, f"logger.out_dir={tmp_path}"])
-    assert not stopped.final_artifacts.completed
+    assert not stopped.completed
     run = tmp_path / "run"
     state = load_checkpoint(run / "state.pt", kind="state")
     assert state["trainer"]["state"]["collected_frames"] == 50
-    assert recipe.main([*RUN, f"logger.out_dir={tmp_path}", "resume=true"]).final_artifacts.completed
+    assert recipe.main([*RUN, f"logger.out_dir={tmp_path}", "resume=true"]).completed
     ref, got = load_checkpoint(reference / "checkpoint.pt"), load_checkpoint(run / "checkpoint.pt")
     assert got["counters"] == ref["counters"]
     assert ref["loss"].keys() == got["loss"].keys()

@@ -132,9 +132,9 @@ def test_device_cpu_given_explicitly_trains_as_the_default(tmp_path):
     recipe = load_recipe("rgcrl")
     weights = []
     for name, extra in (("default", []), ("cpu", ["device=cpu"])):
-        ev = recipe.main([*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}",
-                          f"logger.exp_name={name}", *extra])
-        assert ev.final_artifacts.completed
+        run = recipe.main([*TINY, "logger.backend=none", f"logger.out_dir={tmp_path}",
+                           f"logger.exp_name={name}", *extra])
+        assert run.completed
         weights.append(load_checkpoint(tmp_path / name / "checkpoint.pt")["loss"])
     for key in weights[0]:
         assert torch.equal(weights[0][key], weights[1][key]), key

@@ -96,12 +96,12 @@ def test_sac_recipe_runs_and_its_stochastic_actor_reloads(tmp_path):
     from rgcrl_trl.envs import make_env
     from rgcrl_trl.models import InputNormalizer, make_sac_actor
 
-    evaluation = load_recipe("sac_her").main([*TINY, f"logger.out_dir={tmp_path}",
-                                              "logger.backend=none", "logger.exp_name=run"])
+    run = load_recipe("sac_her").main([*TINY, f"logger.out_dir={tmp_path}",
+                                       "logger.backend=none", "logger.exp_name=run"])
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert [row["epoch"] for row in summary["curve"]] == [1, 2]
     assert summary["counters"]["optim_steps"] == 4 * 3
-    assert_final_is_what_the_policy_scores(tmp_path / "run", evaluation.policy)
+    assert_final_is_what_the_policy_scores(tmp_path / "run", run.evaluation.policy)
     assert 0.0 < summary["curve"][-1]["train/alpha"] < 1.0  # the temperature is tuned
     ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     assert ckpt["normalizer"]["obs.count"] == 200
@@ -114,7 +114,7 @@ def test_sac_recipe_runs_and_its_stochastic_actor_reloads(tmp_path):
     td = env.reset()
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         torch.testing.assert_close(actor(td.clone())["action"],
-                                   evaluation.policy(td.clone())["action"])
+                                   run.evaluation.policy(td.clone())["action"])
 
 
 @pytest.mark.slow

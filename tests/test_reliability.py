@@ -267,7 +267,7 @@ def test_resume_after_a_kill_during_the_final_evaluation(tmp_path):
     expected = load_checkpoint(run / "checkpoint.pt")
     (run / "checkpoint.pt").unlink()
     (run / "summary.json").unlink()
-    assert recipe.main([*base, "resume=true"]).final_artifacts.completed
+    assert recipe.main([*base, "resume=true"]).completed
     got = load_checkpoint(run / "checkpoint.pt")
     assert got["counters"] == expected["counters"] == {"collected_frames": 200, "optim_steps": 12}
     for key in expected["loss"]:
@@ -433,7 +433,7 @@ def test_a_portable_state_resumes_without_its_replay_buffer_and_says_so(tmp_path
     assert "restored" in capsys.readouterr().out
     done = recipe.main([*base, f"logger.out_dir={old}", "resume=true", "collector.epochs=3"])
     assert "replay buffer (200 transitions) was dropped at env step 200" in capsys.readouterr().out
-    assert done.final_artifacts.completed
+    assert done.completed
     summary = json.loads((old / name / "summary.json").read_text())
     assert summary["config"]["logger"]["out_dir"] == str(old)
     assert summary["counters"]["collected_frames"] == 300
@@ -467,7 +467,7 @@ def test_a_run_resumed_without_its_buffer_refills_it_before_learning_again(tmp_p
     capsys.readouterr()
     done = recipe.main([*base, "resume=true", "collector.epochs=4", "replay.refill_transitions=100"])
     out = capsys.readouterr().out
-    assert done.final_artifacts.completed
+    assert done.completed
     assert "[refill] the replay buffer was dropped at env step 200: 50 transitions stored" in out
     assert "learning resumes at env step 300" in out
     summary = json.loads((run / "summary.json").read_text())
