@@ -304,7 +304,7 @@ def register_standard_hooks(trainer, cfg, *, eval_env, actor, normalizer, buffer
         run_state.restore()
         print(f"[resume] {run_dir / STATE_FILE}: {trainer.collected_frames} of "
               f"{total_frames(cfg)} env steps done", flush=True)
-    return TrainingRun(evaluation, run_state, final)
+    return TrainingRun(evaluation=evaluation, run_state=run_state, final_artifacts=final)
 
 
 def cli(main, argv) -> int:
