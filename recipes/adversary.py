@@ -26,7 +26,7 @@ from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 from rgcrl_trl.attacks.learned import (ADVERSARY_REWARDS, OUTPUT_MAPS, AdversaryMDP,
                                       AdversaryReward)
 from rgcrl_trl.attacks.perturbation import PerturbationSet
-from rgcrl_trl.checkpointing import load_policy
+from rgcrl_trl.policy_loading import load_policy
 from rgcrl_trl.config import ConfigError, load_config, validate
 from rgcrl_trl.envs import goal_reward_fn, make_env
 from rgcrl_trl.objectives.td3 import GoalConditionedTD3Loss
@@ -117,14 +117,14 @@ def main(overrides=None):
 
     # 6. trainer and hooks; eval/success_rate is the victim's success under the adversary
     trainer = make_trainer(cfg, collector, loss, stepper, logger)
-    evaluation = register_standard_hooks(
+    run = register_standard_hooks(
         trainer, cfg, eval_env=eval_env, actor=actor, normalizer=normalizer, buffer=buffer,
         target_update=target_update, run_dir=run_dir, logger=logger,
         modules={"loss": loss, "stepper": stepper})
 
     # 7. train
     train(trainer)
-    return evaluation
+    return run
 
 
 if __name__ == "__main__":

@@ -31,8 +31,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase
 
-from rgcrl_trl.checkpointing import (CHECKPOINT_FORMAT, REPLAY_DROPPED, STATE_FILE,  # noqa: F401
-                                     atomic_torch_save, atomic_write_json, load_checkpoint)
+from rgcrl_trl.run_files import (CHECKPOINT_FORMAT, REPLAY_DROPPED, STATE_FILE, atomic_torch_save,
+                                 atomic_write_json)
 from rgcrl_trl.logger import cfg_to_dict  # noqa: F401 (a public name here before)
 from rgcrl_trl.rollouts import evaluate_policy
 from rgcrl_trl.steppers import SummedLossStepper  # noqa: F401 (a public name here before)
@@ -115,7 +115,7 @@ class EpisodeReplay(ReplayBufferTrainer):
 
 
 class ReplayRefill(TrainerHookBase):
-    """After a resume from a portable state (:mod:`rgcrl_trl.checkpointing`: the replay
+    """After a resume from a portable state (:mod:`rgcrl_trl.resume`: the replay
     buffer was dropped), collect ``transitions`` env steps with the restored policy, its
     exploration included, before the learning steps go on (``replay.refill_transitions``).
 
@@ -280,7 +280,9 @@ class FinalArtifacts(TrainerHookBase):
     ``summary.json`` (config, final and per-epoch metrics, timings) in ``run_dir``.
 
     ``modules`` maps names to objects with ``state_dict()`` (networks, loss, optimisers).
-    ``final_eval`` is called once after training for the final metrics.
+    ``final_eval`` is called once after training for the final metrics. ``drops`` returns
+    where the run's replay buffer was dropped (:attr:`rgcrl_trl.resume.RunState.replay_dropped`),
+    recorded in both files when there is any.
 
     Only a run that completed its ``total_frames`` (every collected episode went through its
     learning steps) writes them; a run stopped by a signal or an error writes nothing here
@@ -291,12 +293,14 @@ class FinalArtifacts(TrainerHookBase):
     def __init__(self, run_dir: str | Path, config: dict, modules: dict[str, Any],
                  evaluation: EpochEvaluation, final_eval: Callable[[], dict] | None = None,
                  counters: Callable[[], dict] | None = None, logger=None,
-                 total_frames: int | None = None, keep_state: bool = True):
+                 total_frames: int | None = None, keep_state: bool = True,
+                 drops: Callable[[], list] | None = None):
         self.run_dir = Path(run_dir)
         self.logger = logger
         self.config, self.modules, self.evaluation = config, modules, evaluation
         self.final_eval, self.counters = final_eval, counters
         self.total_frames, self.keep_state = total_frames, keep_state
+        self.drops = drops
         from rgcrl_trl.export import code_commit
         self.commit = code_commit()
         self.summary: dict | None = None
@@ -316,10 +320,10 @@ class FinalArtifacts(TrainerHookBase):
         final = self.final_eval() if self.final_eval is not None else {}
         final_eval_s = time.perf_counter() - t_final
         counters = self.counters() if self.counters is not None else {}
-        dropped = getattr(getattr(self.evaluation, "run_state", None), "replay_dropped", None)
+        dropped = self.drops() if self.drops is not None else None
         ckpt = {"format": CHECKPOINT_FORMAT, "config": self.config, "counters": counters,
                 "commit": self.commit,
-                # resumed from a portable state (rgcrl_trl.checkpointing): a release says so
+                # resumed from a portable state (rgcrl_trl.resume): a release says so
                 **({REPLAY_DROPPED: dropped} if dropped else {}),
                 **{name: m.state_dict() for name, m in self.modules.items()}}
         atomic_torch_save(ckpt, self.run_dir / "checkpoint.pt")
