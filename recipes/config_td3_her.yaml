@@ -38,6 +38,9 @@ optim:
   clip_target: false       # true: critic targets clamped to the sparse reward's return range [-1/(1-gamma), 0] (the HER code's
                            # clip_return; paper: none; rgcrl_trl/objectives/bounded_target.py). Needs the {-1, 0} goal reward
   on_nonfinite: raise      # a NaN/inf loss or gradient: "raise" (error naming it and the step) | "skip" (drop that step, count it)
+model:
+  hidden: [256, 256]       # hidden ReLU layer sizes of the actor and of each critic (Table I: 2 x 256; the HER code
+                           # 3 x 256, rl-zoo 3 x 512)
 eval:
   episodes: 10             # clean test episodes after every evaluated epoch
   final_episodes: 100      # test episodes of the final evaluation (paper: 100 per model)

@@ -21,7 +21,7 @@ import torch
 from torchrl.objectives import SACLoss
 
 from rgcrl_trl.config import ConfigError, load_config, validate
-from rgcrl_trl.models import make_actor_critic, make_sac_actor
+from rgcrl_trl.models import make_actor_critic, make_sac_actor, model_hidden
 from rgcrl_trl.objectives.target_update import PolyakUpdate
 from rgcrl_trl.pipeline import (make_buffer, make_collector, make_envs, make_trainer,
                                 make_value_estimator, register_standard_hooks, setup_run, train,
@@ -58,8 +58,9 @@ def main(overrides=None):
 
     # 2. envs, agent: stochastic goal-conditioned actor on the critic's shared normaliser
     env, eval_env = make_envs(cfg)
-    _, critic, normalizer = make_actor_critic(env)  # the deterministic actor is not used
-    actor = make_sac_actor(env, normalizer, scale_lb=cfg.sac.scale_lb)
+    hidden = model_hidden(cfg)
+    _, critic, normalizer = make_actor_critic(env, hidden=hidden)  # its deterministic actor: unused
+    actor = make_sac_actor(env, normalizer, hidden=hidden, scale_lb=cfg.sac.scale_lb)
 
     # 3. loss: twin soft Q (clipped double-Q), reparameterised actor, temperature (alpha)
     loss = SACLoss(actor, critic, num_qvalue_nets=2, loss_function="l2",

@@ -191,6 +191,10 @@ def validate(cfg: DictConfig) -> DictConfig:
         v = OmegaConf.select(cfg, field)
         _check(isinstance(v, bool), field, v, "must be true or false")
     _check(isinstance(cfg.threads, int) and cfg.threads > 0, "threads", cfg.threads, pos_int)
+    hidden = cfg.model.hidden
+    _check(OmegaConf.is_list(hidden) and len(hidden) > 0
+           and all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in hidden),
+           "model.hidden", hidden, "must be a non-empty list of ints > 0, e.g. [256, 256]")
     return cfg
 
 

@@ -158,6 +158,14 @@ def _dims(env, obs_key, goal_key, action_key):
     return obs_dim, goal_dim, low, high
 
 
+def model_hidden(cfg) -> tuple[int, ...]:
+    """The hidden layer sizes of a run's actor and critics, from its config (a DictConfig or
+    the plain dict a checkpoint holds): ``model.hidden``, or Table I's :data:`HIDDEN` for a
+    config written before the field existed."""
+    model = cfg.get("model")
+    return tuple(int(n) for n in model["hidden"]) if model else HIDDEN
+
+
 def make_actor_critic(env, *, hidden=HIDDEN, normalize: bool = True, clip: float = 5.0,
                       obs_key="observation", goal_key="desired_goal", action_key="action"):
     """Build ``(actor, critic, normalizer)`` from the env's specs.

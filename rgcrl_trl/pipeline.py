@@ -117,9 +117,9 @@ def make_envs(cfg):
 def make_agent(cfg, env):
     """``(actor, critic, normalizer, behaviour)``: goal-conditioned deterministic actor, critic
     (twinned by the loss), shared input normaliser, and the collector's noisy policy."""
-    from rgcrl_trl.models import make_actor_critic, make_exploration_policy
+    from rgcrl_trl.models import make_actor_critic, make_exploration_policy, model_hidden
 
-    actor, critic, normalizer = make_actor_critic(env)
+    actor, critic, normalizer = make_actor_critic(env, hidden=model_hidden(cfg))
     behaviour = make_exploration_policy(actor, env, cfg.collector.exploration_sigma,
                                         cfg.collector.random_action_prob)
     device = learner_device(cfg)

@@ -45,16 +45,17 @@ def load_policy(path, env=None):
     defaults to ``make_env(config["env"]["task"])``.
     """
     from rgcrl_trl.envs import make_env
-    from rgcrl_trl.models import make_actor_critic
+    from rgcrl_trl.models import make_actor_critic, model_hidden
 
     ckpt = load_policy_weights(path)
     cfg = ckpt["config"]
     if env is None:
         env = make_env(cfg["env"]["task"], max_episode_steps=cfg["env"]["episode_steps"])
-    actor, _, normalizer = make_actor_critic(env)
+    hidden = model_hidden(cfg)
+    actor, _, normalizer = make_actor_critic(env, hidden=hidden)
     if "sac" in cfg:  # SAC-HER: a stochastic actor, evaluated in its deterministic mode
         from rgcrl_trl.models import make_sac_actor
-        actor = make_sac_actor(env, normalizer)
+        actor = make_sac_actor(env, normalizer, hidden=hidden)
     actor.load_state_dict(ckpt["actor"])
     if normalizer is not None:
         normalizer.load_state_dict(ckpt["normalizer"])
@@ -67,7 +68,7 @@ def load_agent(path, env=None):
     loss's twin critics (DDPG's only critic), which the critic attack needs.
     """
     from rgcrl_trl.envs import make_env
-    from rgcrl_trl.models import make_actor_critic
+    from rgcrl_trl.models import make_actor_critic, model_hidden
 
     weights = load_policy_weights(path)
     if "loss" not in weights:
@@ -77,7 +78,7 @@ def load_agent(path, env=None):
     if env is None:
         env = make_env(cfg["env"]["task"], max_episode_steps=cfg["env"]["episode_steps"])
     actor, normalizer, cfg = load_policy(path, env)
-    _, critic, _ = make_actor_critic(env)
+    _, critic, _ = make_actor_critic(env, hidden=model_hidden(cfg))
     critic.module.__dict__["normalizer"] = normalizer  # share the loaded statistics
     loss_state = weights["loss"]
     prefix = "qvalue_network_params."  # TD3 / RGCAC / SAC: twin critics stacked on dim 0

@@ -62,7 +62,7 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 ADDED_FIELDS = {"rgcac.train_attack": "mixed", "optim.action_l2": 0.0, "env.grasp_start": 0.0,
                 "protocol": "paper", "attack.blackbox_surrogate": "closed_form",
                 "collector.overlap": False, "device": "cpu",
-                "optim.clip_target": False}
+                "optim.clip_target": False, "model.hidden": [256, 256]}
 
 
 def config_differences(saved: dict, current: dict) -> list[str]:
