@@ -135,13 +135,14 @@ def test_rgcac_stepper_attacks_only_the_batches_of_actor_steps(env):
                                          "optimizer_critic", "optimizer_lambda"}
 
 
-def test_a_checkpoint_of_b556c9a_loads_and_acts_the_same():
-    """A recipe checkpoint written at b556c9a (tests/data, trimmed to the policy and loss):
+def test_a_checkpoint_of_the_hook_layout_loads_and_acts_the_same():
+    """A recipe checkpoint of the older "hook layout" format (the dual step and the loss-side
+    attack as Trainer hooks; tests/data, trimmed to the policy and loss):
     load_policy gives the same actions, and its loss state loads strictly into RGCACLoss."""
     from rgcrl_trl.run_files import load_checkpoint
     from rgcrl_trl.evaluate import load_policy
 
-    path = GOLDEN.parent / "rgcrl_reach_checkpoint_b556c9a.pt"
+    path = GOLDEN.parent / "rgcrl_reach_checkpoint_hook_layout.pt"
     ref = json.loads(path.with_suffix(".json").read_text())
     actor, normalizer, cfg = load_policy(path)
     g = torch.Generator().manual_seed(ref["input_seed"])

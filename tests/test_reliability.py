@@ -333,7 +333,7 @@ def test_old_state_layout_is_migrated_and_unknown_gaps_are_named():
 
     trainer = SimpleNamespace(_modules={"optimization_stepper": None})
     lam = {"state": {}, "param_groups": [{"lr": 1e-3}]}
-    # b556c9a and before: the dual step was a Trainer hook with its own optimiser state, the
+    # the older hook layout: the dual step was a Trainer hook with its own optimiser state, the
     # loss-side attack a hook with a counter; both are the RGCAC stepper's now
     old = {"collector": {}, "loss_module": {}, "state": {},
            "optimization_stepper": {"update_counter": 7},
