@@ -71,6 +71,13 @@ def test_every_method_validates_under_the_tuned_protocol():
     validate(load_config(RECIPES / "config_td3_her.yaml", ["protocol=tuned"]))
     validate_rgcrl(load_config(RECIPES / "config_rgcrl.yaml", ["protocol=tuned"]))
     rddpg_her.validate_rddpg(load_config(RECIPES / "config_rddpg_her.yaml", ["protocol=tuned"]))
+    # the adversary collects in-process (its env wraps the victim): the layer leaves overlap off
+    import adversary
+    victim = RECIPES.parent / "models" / "Reach" / "td3_her_s0.pt"
+    adv = load_config(RECIPES / "config_adversary.yaml", ["protocol=tuned", f"adversary.victim={victim}"])
+    assert LAYER["collector"]["overlap"] is True and adv.collector.overlap is False
+    assert adv.replay.batch_size == LAYER["replay"]["batch_size"]
+    adversary.validate_adversary(adv)
 
 
 def test_skip_for_must_name_a_setting_of_the_layer(tmp_path):

@@ -7,9 +7,11 @@ optim:
   tau: 0.05                # rl-zoo tqc.yml; the HER code's polyak 0.95
   action_l2: 1.0           # the HER code's action_l2 (keeps a deterministic actor off the tanh bounds)
 replay:
-  batch_size: 1024         # larger batches, fewer steps: the same gradient samples per env step at a
-collector:                 # lower cost per sample (docs/benchmarks.md)
-  learning_steps: 12       # 12 x 1024 per 50-step episode = 246 samples per env step (paper protocol: 256)
+  batch_size: 2048         # rl-zoo's batch; 2048 x 3 per 50-step episode = 123 gradient samples per env step
+collector:                 # (paper protocol: 256); it learned PickAndPlace as well as 1024 x 12 (docs/tuned.md)
+  learning_steps: 3        # at 2.5x the wall-clock rate (docs/benchmarks_overlap.md)
+  overlap: true            # collection in a worker process, one episode of policy lag (rgcrl_trl/collection.py)
 skip_for:                  # settings a method does not have, left at its own config's value
   sac_her: [optim.action_l2]   # the penalty keeps a deterministic actor off the tanh bounds; SAC's actor
                                # is stochastic and its entropy term does that
+  adversary: [collector.overlap]   # its env wraps the victim: collected in-process
