@@ -476,6 +476,7 @@ LOOP_SETTINGS = {
     "tuned": ["replay.batch_size=2048", "collector.learning_steps=6"],
     "tuned L3": ["replay.batch_size=2048", "collector.learning_steps=3"],
     "tuned L2": ["replay.batch_size=2048", "collector.learning_steps=2"],   # --loop only
+    "tuned protocol": ["protocol=tuned"],        # recipes/protocols/tuned.yaml as it stands (--loop only)
     "push hint": ["replay.batch_size=1024", "collector.learning_steps=12", "optim.gamma=0.95",
                   "optim.tau=0.05", "optim.action_l2=1.0"],
 }
