@@ -4,6 +4,7 @@ notice. Not part of CI (it takes an hour or more on two cores); run it by hand:
     nice -n 19 python benchmarks/mutation.py                 # every module
     nice -n 19 python benchmarks/mutation.py her rollouts    # some of them
     python benchmarks/mutation.py --report                   # scores of the last runs
+    nice -n 19 python benchmarks/mutation.py --rerun-survivors her   # after adding tests
 
 Each module is mutated in its own scratch copy of the repository (``--work``, default
 ``/tmp/rgcrl-mutation/<module>``; the checkout is never modified) and each mutant is
@@ -13,6 +14,12 @@ goal reward (``GoalReward``). The score is killed / (killed + survived); mutants
 selected test executes count as survived. Surviving mutants are listed with
 ``--report --survivors`` and shown with ``mutmut show NAME`` inside the module's work
 directory. Results and the explanation of every survivor: ``docs/testing.md``.
+
+``--rerun-survivors`` re-checks only the last run's survivors against the checkout's current
+tests (copied into the work directory) and keeps every other verdict of that run. It refuses
+when the module's code or its test selection changed since the run (then rerun the module):
+with the same code, added tests can turn a survivor into a kill but never a kill into a
+survivor, so the kept kills stand as long as no test was weakened or removed.
 
 Needs ``pip install mutmut==3.10.0`` in the environment that runs it.
 """
@@ -94,7 +101,7 @@ def undecorate(source: str) -> str:
 
 def prepare(name: str, work: Path) -> Path:
     """A scratch copy of the repository whose pyproject.toml configures mutmut for ``name``."""
-    path, tests, _ = MODULES[name]
+    path = MODULES[name][0]
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
@@ -106,8 +113,15 @@ def prepare(name: str, work: Path) -> Path:
             shutil.copy2(src, work / entry)
     target = work / path
     target.write_text(undecorate(target.read_text()))
-    toml = (work / "pyproject.toml").read_text()
-    toml += "\n[tool.mutmut]\n" + "\n".join([
+    toml = (work / "pyproject.toml").read_text() + mutmut_config(name)
+    (work / "pyproject.toml").write_text(toml)
+    return work
+
+
+def mutmut_config(name: str) -> str:
+    """The ``[tool.mutmut]`` section appended to the scratch copy's pyproject.toml."""
+    path, tests, _ = MODULES[name]
+    return "\n[tool.mutmut]\n" + "\n".join([
         'source_paths = ["rgcrl_trl"]',
         f'only_mutate = ["{path}"]',
         'also_copy = ["recipes", "models", "sota-check", "README.md"]',
@@ -117,8 +131,6 @@ def prepare(name: str, work: Path) -> Path:
         "timeout_multiplier = 5.0",
         "timeout_constant = 20.0",
     ]) + "\n"
-    (work / "pyproject.toml").write_text(toml)
-    return work
 
 
 def run(name: str, work: Path, max_children: int) -> None:
@@ -130,6 +142,44 @@ def run(name: str, work: Path, max_children: int) -> None:
     print(f"[{name}] {' '.join(cmd)} (in {work}, log {work / 'mutmut.log'})", flush=True)
     with open(work / "mutmut.log", "w") as log:
         subprocess.run(cmd, cwd=work, check=False, stdout=log, stderr=subprocess.STDOUT)
+
+
+def meta_file(name: str, work: Path) -> Path:
+    return work / "mutants" / (MODULES[name][0] + ".meta")
+
+
+def rerun_survivors(name: str, work: Path, max_children: int) -> None:
+    """Re-check the last run's survivors with the checkout's tests; keep its other verdicts."""
+    path = MODULES[name][0]
+    meta = meta_file(name, work)
+    if not meta.is_file():
+        raise SystemExit(f"[{name}] no earlier run in {work}: run the module first")
+    if (work / path).read_text() != undecorate((ROOT / path).read_text()):
+        raise SystemExit(f"[{name}] {path} changed since the run in {work}: rerun the module")
+    if not (work / "pyproject.toml").read_text().endswith(mutmut_config(name)):
+        raise SystemExit(f"[{name}] the test selection changed since the run: rerun the module")
+    before = json.loads(meta.read_text())["exit_code_by_key"]
+    by = results(work, MODULES[name][2])
+    survivors = sorted(m for status, ms in by.items() if status not in ("killed", "timeout")
+                       for m in ms)
+    if not survivors:
+        print(f"[{name}] no survivors to rerun")
+        return
+    shutil.rmtree(work / "tests")
+    shutil.copytree(ROOT / "tests", work / "tests", ignore=shutil.ignore_patterns("__pycache__"))
+    cmd = [sys.executable, "-m", "mutmut", "run", f"--max-children={max_children}", *survivors]
+    print(f"[{name}] rerunning {len(survivors)} survivors (in {work}, log "
+          f"{work / 'mutmut-rerun.log'})", flush=True)
+    with open(work / "mutmut-rerun.log", "w") as log:
+        subprocess.run(cmd, cwd=work, check=False, stdout=log, stderr=subprocess.STDOUT)
+    # mutmut forgets every verdict of the functions an edited test file covers: put back
+    # the ones of the mutants not rerun (the earlier run's kills)
+    data = json.loads(meta.read_text())
+    rerun = set(survivors)
+    for key, code in before.items():
+        if key not in rerun:
+            data["exit_code_by_key"][key] = code
+    meta.write_text(json.dumps(data, indent=4))
 
 
 def results(work: Path, glob: str | None) -> dict[str, list[str]]:
@@ -177,11 +227,16 @@ def main(argv=None) -> None:
                         help="mutants tested at once (default 1: two cores beside trainings)")
     parser.add_argument("--report", action="store_true", help="only print the last results")
     parser.add_argument("--survivors", action="store_true", help="list surviving mutants")
+    parser.add_argument("--rerun-survivors", action="store_true",
+                        help="re-check only the last run's survivors with the current tests")
     args = parser.parse_args(argv)
     names = args.modules or list(MODULES)
     if not args.report:
         for name in names:
-            run(name, args.work / name, args.max_children)
+            if args.rerun_survivors:
+                rerun_survivors(name, args.work / name, args.max_children)
+            else:
+                run(name, args.work / name, args.max_children)
     report(names, args.work, args.survivors)
 
 
