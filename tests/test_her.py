@@ -134,10 +134,21 @@ def test_extend_refuses_non_episodes():
         rb.extend(episode(1)[:5].unsqueeze(0))
     with pytest.raises(ValueError, match="whole episodes"):
         rb.extend(episode(1))  # a flat [T] batch, not [1, T]
-    bad = episode(2)
-    bad["next", "done"][3] = True
+    message = ("HERTransform: an episode ends before its last step; variable-length episodes "
+               "are not supported (build the env with terminate_on_success=False and make "
+               "the collector's frames_per_batch a multiple of the episode length)")
+    for step in (3, T - 2):                     # T - 2: the last step before the final one
+        bad = episode(2)
+        bad["next", "done"][step] = True
+        with pytest.raises(ValueError) as err:
+            rb.extend(bad.unsqueeze(0))
+        assert str(err.value) == message
+    # inv is the same check, for a caller that runs the transform by hand
+    her = HERTransform(REWARD, T)
+    ep = episode(3).unsqueeze(0)
+    assert her.inv(ep) is ep
     with pytest.raises(ValueError, match="ends before its last step"):
-        rb.extend(bad.unsqueeze(0))
+        her.inv(bad.unsqueeze(0))
 
 
 def test_bad_arguments():
@@ -279,6 +290,26 @@ def test_the_draws_are_the_documented_formulas(strategy):
     again = HERTransform(REWARD, T, strategy=strategy, relabel_ratio=0.6,
                          generator=torch.Generator().manual_seed(5))(episodes.clone())
     assert torch.equal(again["desired_goal"], out["desired_goal"])
+    # each call draws exactly rand(3, B): the second call reads the generator's next 3 B numbers
+    second = her(episodes.clone())
+    g = torch.Generator().manual_seed(5)
+    torch.rand(3, B, generator=g)                                   # the first call's draws
+    u2 = torch.rand(3, B, generator=g)
+    assert torch.equal(second["observation"][:, 1].long(), (u2[0] * T).long())
+    assert torch.equal(second["relabelled"], u2[2] < 0.6)
+
+
+def test_relabelled_iff_the_draw_is_strictly_below_the_ratio():
+    """relabel = u2 < ratio: with the ratio equal to one of the draws (a float32 value, exact
+    as a Python float), that transition keeps its goal and every smaller draw is relabelled."""
+    B = 8
+    episodes = torch.stack([episode(e) for e in range(B)])
+    u = torch.rand(3, B, generator=torch.Generator().manual_seed(7))
+    ratio = float(u[2].sort().values[B // 2])           # the median draw, exactly
+    out = HERTransform(REWARD, T, relabel_ratio=ratio,
+                       generator=torch.Generator().manual_seed(7))(episodes)
+    assert torch.equal(out["relabelled"], u[2] < ratio)
+    assert int(out["relabelled"].sum()) == B // 2       # the draw equal to the ratio: not
 
 
 def test_forward_keeps_any_leading_shape_and_the_stored_dtypes():
@@ -316,3 +347,190 @@ def test_shape_errors_say_what_was_wrong():
         with pytest.raises(ValueError, match="episode_length must be a positive int"):
             HERTransform(REWARD, bad)
     HERTransform(REWARD, 1)
+
+
+def _nested_episode(e: int) -> TensorDict:
+    """episode(e) with the goals, reward and success flag under an "agent" sub-key."""
+    ep = episode(e)
+    out = TensorDict({"observation": ep["observation"],
+                      "next": {"observation": ep["next", "observation"],
+                               "done": ep["next", "done"]}}, [T])
+    for key in ("achieved_goal", "desired_goal"):
+        out["agent", key] = ep[key]
+        out["next", "agent", key] = ep["next", key]
+    out["next", "agent", "reward"] = ep["next", "reward"]
+    out["next", "agent", "is_success"] = torch.ones(T, 1, dtype=torch.bool)   # stale on purpose
+    return out
+
+
+def test_nested_keys_are_relabelled_in_place():
+    """Nested keys: the next entries are ("next", "agent", name); the goal, reward and the
+    success flag under them are rewritten from the next achieved goal."""
+    agent = {f"{k}_key": ("agent", k) for k in ("achieved_goal", "desired_goal", "reward")}
+    her = HERTransform(REWARD, T, relabel_ratio=1.0, success_key=("agent", "is_success"),
+                       done_key=("agent", "done"), generator=torch.Generator().manual_seed(2),
+                       **agent)
+    assert her.next_success_key == ("next", "agent", "is_success")
+    assert her.next_done_key == ("next", "agent", "done")
+    out = her(torch.stack([_nested_episode(e) for e in range(20)]))
+    goal, achieved = out["agent", "desired_goal"], out["next", "agent", "achieved_goal"]
+    assert torch.equal(out["next", "agent", "desired_goal"], goal)
+    assert torch.equal(goal[:, 0], out["observation"][:, 0])                 # same episode
+    reached = (achieved - goal).norm(dim=-1, keepdim=True) < THRESH
+    assert torch.equal(out["next", "agent", "is_success"], reached)
+    assert torch.equal(out["next", "agent", "reward"], -(~reached).float())
+    assert reached.any() and (~reached).any()
+
+
+# ------------------------------------------------------------------ make_her_replay_buffer
+def test_buffer_defaults_and_sizes():
+    """Defaults: 1e6 transitions (1e6 / T whole episodes), batches of 256; the capacity is
+    the whole episodes that fit (buffer_transitions // T); one episode is enough."""
+    default = make_her_replay_buffer(REWARD, episode_length=1)
+    assert default.storage.max_size == 1_000_000
+    default.extend(episode(0, T=1).unsqueeze(0))
+    assert default.sample().batch_size == torch.Size([256])
+    rb = make_her_replay_buffer(REWARD, episode_length=T, buffer_transitions=4 * T + T // 2,
+                                batch_size=32)
+    assert rb.storage.max_size == 4
+    for e in range(6):                                    # wraps around after 4 episodes
+        rb.extend(episode(e).unsqueeze(0))
+    assert len(rb) == 4
+    check_batch(rb.sample(), "future", range(2, 6))
+    one = make_her_replay_buffer(REWARD, episode_length=T, buffer_transitions=T, batch_size=1)
+    one.extend(episode(5).unsqueeze(0))
+    assert len(one) == 1 and one.sample()["observation"].tolist()[0][0] == 5.0
+    for bad in (0, -3, 2.5):
+        with pytest.raises(ValueError) as err:
+            make_her_replay_buffer(REWARD, episode_length=T, batch_size=bad)
+        assert str(err.value) == f"batch_size must be a positive int, got {bad!r}"
+
+
+def test_buffer_passes_its_device_prefetch_and_generator_on():
+    assert make_her_replay_buffer(REWARD, episode_length=T, device="meta").storage.device == \
+        torch.device("meta")
+    rb = make_her_replay_buffer(REWARD, episode_length=T, buffer_transitions=4 * T,
+                                batch_size=8, prefetch=2)
+    rb.extend(episode(0).unsqueeze(0))
+    rb.sample()
+    assert rb.stats()["prefetch_queue_size"] == 2         # two batches drawn ahead
+    # the HER draws come from the generator: with one stored episode (so the sampler's
+    # index is always 0), the batch is the same whatever the global seed
+    batches = []
+    for global_seed in (0, 1):
+        rb = make_her_replay_buffer(REWARD, episode_length=T, buffer_transitions=4 * T,
+                                    batch_size=64, generator=torch.Generator().manual_seed(9))
+        rb.extend(episode(0).unsqueeze(0))
+        torch.manual_seed(global_seed)
+        batches.append(rb.sample())
+    u = torch.rand(3, 64, generator=torch.Generator().manual_seed(9))
+    for b in batches:
+        assert torch.equal(b["observation"][:, 1].long(), (u[0] * T).long())
+        assert torch.equal(b["relabelled"], u[2] < 0.8)
+
+
+# ------------------------------------------------------------------ HindsightReplayBuffer
+def _her_buffer(**kwargs):
+    from torchrl.data import LazyTensorStorage
+
+    from rgcrl_trl.her import HindsightReplayBuffer
+
+    kwargs.setdefault("storage", LazyTensorStorage(5))
+    rb = HindsightReplayBuffer(batch_size=64, transform=HERTransform(REWARD, T), **kwargs)
+    for e in range(3):
+        rb.extend(episode(e).unsqueeze(0))
+    return rb
+
+
+def test_two_step_gather_reads_two_steps_and_one_packed_row_gather():
+    """make_her_replay_buffer's sample reads one packed row per sampled transition (one
+    gather call) and never the storage's whole-episode get; a plain tensor storage reads the
+    two steps key by key and gives the transform path's batch."""
+    rb = filled(3, capacity=5, batch=64)
+    storage = rb.storage
+    calls = {"get": 0, "gather": 0}
+    get, gather = storage.get, storage.gather
+
+    def counting(name, fn):
+        def wrapped(*args, **kwargs):
+            calls[name] += 1
+            return fn(*args, **kwargs)
+        return wrapped
+    storage.get, storage.gather = counting("get", get), counting("gather", gather)
+    check_batch(rb.sample(), "future", range(3))
+    assert calls == {"get": 0, "gather": 1}
+    plain = _her_buffer()
+    assert plain._her() is not None and getattr(plain.storage, "packed", None) is None
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    ref = TensorDictReplayBuffer(storage=LazyTensorStorage(5), batch_size=64,
+                                 transform=HERTransform(REWARD, T))
+    for e in range(3):
+        ref.extend(episode(e).unsqueeze(0))
+    torch.manual_seed(4)
+    a = ref.sample()
+    torch.manual_seed(4)
+    b = plain.sample()
+    for key in a.keys(True, True):
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_her_buffer_takes_torchrls_path_for_what_the_two_step_gather_skips():
+    """A collate function, a sample unit, a writer that tracks generations, a list storage,
+    a single transform that is not HER's, or a storage of transitions: TorchRL's own
+    sampling, with its effect visible in the batch."""
+    from torchrl.data import LazyTensorStorage, ListStorage
+    from torchrl.data.replay_buffers.sample_units import SampleUnit
+    from torchrl.data.replay_buffers.writers import RoundRobinWriter
+    from torchrl.envs.transforms import ExcludeTransform
+
+    from rgcrl_trl.her import HindsightReplayBuffer
+
+    collated = []
+    rb = _her_buffer(collate_fn=lambda data: collated.append(data.shape) or data)
+    assert rb._her() is None
+    check_batch(rb.sample(), "future", range(3))
+    assert collated == [torch.Size([64, T])]
+
+    class FirstEpisode(SampleUnit):                      # every anchor -> episode 0
+        def expand(self, index, info, storage):
+            return torch.zeros_like(index), info
+    rb = _her_buffer(sample_unit=FirstEpisode())
+    assert rb._her() is None and (rb.sample()["observation"][:, 0] == 0).all()
+
+    rb = _her_buffer(writer=RoundRobinWriter(track_generations=True))
+    _, info = rb.sample(return_info=True)
+    assert rb._her() is None and "index_generation" in info
+
+    rb = _her_buffer(storage=ListStorage(5))
+    assert rb._her() is None
+    check_batch(rb.sample(), "future", range(3))
+
+    rb = HindsightReplayBuffer(storage=LazyTensorStorage(8), batch_size=4,
+                               transform=ExcludeTransform("action"))
+    rb.extend(episode(0))                                  # flat transitions, no HER
+    assert rb._her() is None and "action" not in rb.sample().keys()
+
+    with pytest.raises(ValueError, match=r"stores whole episodes of 10 steps; the sampled "
+                                         r"batch has batch shape \(64,\)"):
+        _her_buffer(storage=LazyTensorStorage(5, ndim=2)).sample()
+    with pytest.raises(TypeError):                         # keyword-only, as TorchRL's
+        HindsightReplayBuffer(LazyTensorStorage(5))
+
+
+def test_her_buffer_refuses_an_index_that_is_not_one_dimensional():
+    from torchrl.data.replay_buffers import RandomSampler
+
+    class Reshaped(RandomSampler):
+        def __init__(self, reshape):
+            super().__init__()
+            self.reshape = reshape
+
+        def sample(self, storage, batch_size):
+            index, info = super().sample(storage, batch_size)
+            return self.reshape(index), info
+    for reshape, kind in ((lambda i: i[:, None], "Tensor"), (lambda i: (i,), "tuple")):
+        rb = _her_buffer(sampler=Reshaped(reshape))
+        with pytest.raises(RuntimeError) as err:
+            rb.sample()
+        assert str(err.value) == (f"HindsightReplayBuffer: the sampler returned an index of "
+                                  f"type {kind}; expected a 1-D tensor")
