@@ -9,6 +9,7 @@ is not detached, a dual step of the wrong sign, or a budget on the wrong block f
 Eq. numbers are the paper's: 2 (the budgets), 4 (f), 14-17 (critic target and loss), 24-25
 (actor loss), 26 (dual step).
 """
+import copy
 import math
 
 import pytest
@@ -146,6 +147,8 @@ def test_critic_loss_is_clipped_double_q_on_the_smoothed_target_action(cls):
     assert ((raw > HIGH) | (raw < LOW)).any()
     assert (tq[0] < tq[1]).any() and (tq[1] < tq[0]).any()
     torch.testing.assert_close(meta["target_value"], y, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(meta["next_state_value"], torch.minimum(*tq), rtol=1e-5,
+                               atol=1e-6)
     torch.testing.assert_close(meta["pred_value"], torch.stack(cur), rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
     # forward writes each sample's priority: the larger of the twin squared TD errors
@@ -559,3 +562,114 @@ def test_stepper_defaults_delay_the_actor_by_two_and_clear_the_gradients():
         assert all(p.grad is None for p in leaves(loss.actor_network_params))
         assert loss.log_lambda.grad is None
     assert moved == [False, True, False, True]
+
+
+def _trainer(loss, clip_norm=None, replay_buffer=None):
+    class _Trainer:
+        loss_module, clip_grad_norm = loss, True
+
+        @staticmethod
+        def compute_loss(td, method):
+            return getattr(loss, method)(td)
+    _Trainer.clip_norm, _Trainer.replay_buffer = clip_norm, replay_buffer
+    return _Trainer
+
+
+def _adam_stepper(loss):
+    return RGCACOptimizationStepper(
+        torch.optim.Adam(leaves(loss.actor_network_params), lr=0.01),
+        torch.optim.Adam(leaves(loss.qvalue_network_params), lr=0.01),
+        torch.optim.Adam([loss.log_lambda], lr=0.1))
+
+
+def test_stepper_resumes_from_its_state_dict():
+    """A stepper loaded from another's state_dict (its step count and all three Adam states,
+    the dual one included) takes the same next actor and dual step as the original."""
+    loss, _ = make_loss(lambda_init=0.5)
+    stepper = _adam_stepper(loss)
+    for seed in range(3):                                   # critic, actor + dual, critic
+        torch.manual_seed(seed)
+        stepper.step(_trainer(loss), hand_batch(seed))
+    resumed_loss, _ = make_loss(lambda_init=0.5)
+    resumed_loss.load_state_dict(loss.state_dict())
+    resumed = _adam_stepper(resumed_loss)
+    # a copy, as a checkpoint file gives: the optimisers' state_dicts hold their live tensors
+    resumed.load_state_dict(copy.deepcopy(stepper.state_dict()))
+    assert resumed.optimizer_lambda.state_dict()["state"][0]["step"] == 1
+    for run_loss, run in ((loss, stepper), (resumed_loss, resumed)):
+        torch.manual_seed(7)
+        run.step(_trainer(run_loss), hand_batch(7))          # step 4: actor and dual
+    assert float(resumed_loss.log_lambda) == pytest.approx(float(loss.log_lambda), abs=1e-6)
+    assert resumed.optimizer_lambda.state_dict()["state"][0]["step"] == 2
+    for k, p in loss.actor_network_params.items(True, True):
+        torch.testing.assert_close(resumed_loss.actor_network_params[k], p, msg=str(k))
+
+
+def test_stepper_writes_the_twin_max_squared_td_error_as_the_priority():
+    """With a prioritised buffer, each step hands the batch back with priority
+    max_z (Q_z(s, a, g) - y)^2, at the critics before the step (Eq. 15's y); a buffer
+    without priorities is left alone."""
+    loss, norm = make_loss()
+    td = hand_batch()
+    with torch.no_grad():
+        torch.manual_seed(11)
+        nu = torch.randn(B, 2)
+        eps = (POLICY_NOISE * nu).clamp(-NOISE_CLIP, NOISE_CLIP)
+        s1, g1 = td["next", "observation"], td["next", "desired_goal"]
+        a1 = torch.maximum(torch.minimum(pi(loss.target_actor_network_params, norm, s1, g1)
+                                         + eps, HIGH), LOW)
+        y = td["next", "reward"].squeeze(-1) + GAMMA * (
+            1.0 - td["next", "terminated"].squeeze(-1).float()) * torch.minimum(
+            *[q(loss.target_qvalue_network_params, z, norm, s1, g1, a1) for z in (0, 1)])
+        cur = [q(loss.qvalue_network_params, z, norm, td["observation"], td["desired_goal"],
+                 td["action"]) for z in (0, 1)]
+        want = torch.maximum((cur[0] - y) ** 2, (cur[1] - y) ** 2)
+
+    class _Prioritised:
+        seen = []
+
+        def update_tensordict_priority(self, batch):
+            self.seen.append(batch["td_error"].clone())
+    buffer = _Prioritised()
+    torch.manual_seed(11)
+    _adam_stepper(loss).step(_trainer(loss, replay_buffer=buffer), td.clone())
+    assert len(buffer.seen) == 1
+    torch.testing.assert_close(buffer.seen[0], want, rtol=1e-5, atol=1e-6)
+    plain = td.clone()
+    torch.manual_seed(11)
+    _adam_stepper(loss).step(_trainer(loss, replay_buffer=object()), plain)
+    assert "td_error" not in plain.keys()
+
+
+def test_td3_value_loss_with_another_estimator_is_torchrls():
+    """A value estimator other than TD(0) takes TorchRL's own TD3Loss.value_loss: the same
+    loss and target as torchrl's TD3Loss on the same parameters and noise."""
+    from torchrl.objectives import TD3Loss, ValueEstimators
+    loss, _ = make_loss(GoalConditionedTD3Loss)
+    ref = TD3Loss(loss.actor_network, loss.qvalue_network,
+                  action_spec=_SpecEnv.full_action_spec["action"], num_qvalue_nets=2,
+                  policy_noise=POLICY_NOISE, noise_clip=NOISE_CLIP, loss_function="l2")
+    ref.load_state_dict(loss.state_dict())
+    for module in (loss, ref):
+        module.make_value_estimator(ValueEstimators.TD1, gamma=GAMMA)
+    td = hand_batch()
+    torch.manual_seed(11)
+    got, meta = loss.value_loss(td.clone())
+    torch.manual_seed(11)
+    want, want_meta = ref.value_loss(td.clone())
+    torch.testing.assert_close(got, want)
+    torch.testing.assert_close(meta["target_value"], want_meta["target_value"])
+
+
+def test_td3_loss_moved_to_float64_reads_its_new_weights():
+    """.double() replaces the parameter tensors: the loss then computes in float64 on them
+    (the same critic loss as in float32, to float32 precision)."""
+    loss, _ = make_loss(GoalConditionedTD3Loss)
+    td = hand_batch()
+    torch.manual_seed(11)
+    single, _ = loss.value_loss(td.clone())
+    loss.double()
+    torch.manual_seed(11)
+    double, meta = loss.value_loss(td.apply(lambda x: x.double() if x.is_floating_point() else x))
+    assert double.dtype == meta["pred_value"].dtype == torch.float64
+    torch.testing.assert_close(double.float(), single, rtol=1e-4, atol=1e-5)
