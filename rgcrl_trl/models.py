@@ -304,8 +304,13 @@ def mlp_weights(params: TensorDictBase, mlp: nn.Module, prefix: tuple = ()) -> l
 
 
 def mlp_apply(x: torch.Tensor, layers) -> torch.Tensor:
-    """The MLP of :func:`mlp_weights` on ``x``: ``[B, in]`` with ``[out, in]`` weights, or
-    ``[Z, B, in] -> [Z, B, out]`` with stacked ``[Z, out, in]`` ones (all Z critics at once)."""
+    """The MLP of :func:`mlp_weights` on ``x``: ``[*B, in] -> [*B, out]`` with ``[out, in]``
+    weights, or ``[Z, *B, in] -> [Z, *B, out]`` with stacked ``[Z, out, in]`` ones (all Z
+    critics at once); ``*B`` is any number of batch dims."""
+    stacked = layers[0][0].dim() == 3
+    lead = x.shape[:-1]
+    if x.dim() != 2 + stacked:      # addmm / baddbmm take exactly one batch dim
+        x = x.reshape(*lead[:stacked], -1, x.shape[-1])
     for w, b, relu in layers:
         if w.dim() == 2:
             x = torch.addmm(b, x, w.t())           # what F.linear runs for a 2-D input
@@ -313,4 +318,4 @@ def mlp_apply(x: torch.Tensor, layers) -> torch.Tensor:
             x = torch.baddbmm(b.unsqueeze(-2), x, w.transpose(-1, -2))
         if relu:
             x = torch.relu(x)
-    return x
+    return x.reshape(*lead, x.shape[-1])

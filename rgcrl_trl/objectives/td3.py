@@ -99,9 +99,9 @@ class GoalConditionedTD3Loss(TD3Loss):
             self._stacked = nets
         return self._stacked or None
 
-    def _apply(self, fn, *args, **kwargs):
+    def _apply(self, fn):   # LossModule._apply's signature
         self._stacked = None  # .to(device) / .double() replace the tensors: read them again
-        return super()._apply(fn, *args, **kwargs)
+        return super()._apply(fn)
 
     def normalize(self, obs: torch.Tensor, goal: torch.Tensor):
         """The networks' normalised inputs (the raw ones for networks that normalise inside)."""
@@ -145,11 +145,14 @@ class GoalConditionedTD3Loss(TD3Loss):
             inv_scale = inv_scale[index]
         if detach:
             layers = [(w.detach(), b.detach(), relu) for w, b, relu in layers]
+        batch = obs.shape[:-1]
+        obs, goal, action = (x.reshape(-1, x.shape[-1]) for x in (obs, goal, action))
         if layers[0][0].dim() == 3:                      # all critics: a leading [Z] dim
             z = layers[0][0].shape[0]
             obs, goal = obs.expand(z, *obs.shape), goal.expand(z, *goal.shape)
             action = action.expand(z, *action.shape)
-        return mlp_apply(critic_input(obs, goal, action, inv_scale), layers).squeeze(-1)
+        values = mlp_apply(critic_input(obs, goal, action, inv_scale), layers).squeeze(-1)
+        return values.reshape(*values.shape[:-1], *batch)
 
     def _reduce(self, per_sample: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
         # TorchRL's reduction: priority weights and loss masks of the batch, `reduction`
