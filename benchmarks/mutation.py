@@ -57,7 +57,7 @@ MODULES = {
                   ["tests/test_attacks.py", "tests/test_equations.py"], None),
     "rgcac": ("rgcrl_trl/objectives/rgcac.py",
               ["tests/test_equations.py", "tests/test_rgcac.py", "tests/test_losses.py",
-               "tests/test_nonfinite_inputs.py"], None),
+               "tests/test_nonfinite_inputs.py", "tests/test_action_penalty.py"], None),
     "td3": ("rgcrl_trl/objectives/td3.py",
             ["tests/test_equations.py", "tests/test_losses.py", "tests/test_rgcac.py",
              "tests/test_nonfinite_inputs.py", "tests/test_action_penalty.py",

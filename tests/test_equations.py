@@ -673,3 +673,17 @@ def test_td3_loss_moved_to_float64_reads_its_new_weights():
     double, meta = loss.value_loss(td.apply(lambda x: x.double() if x.is_floating_point() else x))
     assert double.dtype == meta["pred_value"].dtype == torch.float64
     torch.testing.assert_close(double.float(), single, rtol=1e-4, atol=1e-5)
+
+
+def test_stepper_keeps_zeroed_gradients_when_asked():
+    """``zero_grad_set_to_none=False`` reaches the optimisers: zeroed, not cleared."""
+    loss, _ = make_loss()
+    opts = [torch.optim.SGD(leaves(loss.actor_network_params), lr=0.1),
+            torch.optim.SGD(leaves(loss.qvalue_network_params), lr=0.1),
+            torch.optim.SGD([loss.log_lambda], lr=0.1)]
+    stepper = RGCACOptimizationStepper(*opts, zero_grad_set_to_none=False)
+    for _ in range(2):
+        stepper.step(_trainer(loss), hand_batch())
+    for p in [*leaves(loss.qvalue_network_params), *leaves(loss.actor_network_params),
+              loss.log_lambda]:
+        assert p.grad is not None and not p.grad.any()

@@ -1,8 +1,10 @@
 import copy
+import math
 
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torchrl.objectives import SoftUpdate, TD3Loss
 
 from rgcrl_trl.envs import make_env
@@ -229,3 +231,47 @@ def test_stepper_attacks_only_the_unrelabelled_rows_with_robust_goals_desired(en
     assert seen == [int(kept.sum())]
     torch.testing.assert_close(td["observation_perturbed"][kept], td["observation"][kept] + 1.0)
     torch.testing.assert_close(td["observation_perturbed"][~kept], td["observation"][~kept])
+
+
+def test_argument_bounds(env):
+    """beta = 0 and lambda_min = lambda_init = lambda_max are allowed; lambda_min = 0 is not;
+    the default clamp of lambda is [1e-4, 1e4]; an actor reading another observation key than
+    the loss's is refused by name."""
+    spec = env.full_action_spec["action"]
+    actor, critic, _ = make_actor_critic(env)
+    assert RGCACLoss(actor, critic, action_spec=spec, beta=0).beta == 0.0
+    fixed = RGCACLoss(actor, critic, action_spec=spec, lambda_min=2.0, lambda_init=2.0,
+                      lambda_max=2.0)
+    assert float(fixed.lambda_) == pytest.approx(2.0)
+    with pytest.raises(ValueError, match=r"0 < lambda_min .* got 0.0, 1.0"):
+        RGCACLoss(actor, critic, action_spec=spec, lambda_min=0.0)
+    default = RGCACLoss(actor, critic, action_spec=spec)
+    assert float(default.min_log_lambda) == pytest.approx(math.log(1e-4))
+    assert float(default.max_log_lambda) == pytest.approx(math.log(1e4))
+    renamed = TensorDictModule(actor.module, in_keys=["obs", "desired_goal"],
+                               out_keys=["action"])
+    with pytest.raises(ValueError, match="observation key 'observation' is not the actor's "
+                                         "first in_key 'obs'"):
+        RGCACLoss(renamed, critic, action_spec=spec)
+
+
+def test_per_sample_actor_loss_is_minus_twin_mean_plus_lambda_f(env):
+    """With ``reduction="none"`` the actor loss is Eq. 25 per sample: ``-mean_z Q_z + lambda f``."""
+    loss = make_loss(env, reduction="none", lambda_init=0.5)
+    td = batch(env, seed=3)
+    _, f = loss.policy_divergence(td)
+    per_sample, meta = loss.actor_loss(td)
+    q = meta["state_action_value_actor"]
+    assert q.shape == (2, B) and not torch.allclose(q[0], q[1])
+    torch.testing.assert_close(per_sample, -q.mean(0) + 0.5 * f.detach())
+
+
+def test_robust_goals_desired_with_one_kept_goal_weights_its_f_fully(env):
+    td = batch(env, seed=4)
+    td["relabelled"] = torch.ones(B, dtype=torch.bool)
+    td["relabelled"][7] = False
+    loss = make_loss(env, robust_goals="desired")
+    _, f = loss.policy_divergence(td)
+    value, meta = loss.actor_loss(td)
+    q = meta["state_action_value_actor"].mean(0)
+    torch.testing.assert_close(value, -q.mean() + loss.lambda_ * f.detach()[7])
