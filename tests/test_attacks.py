@@ -811,3 +811,81 @@ def test_strongest_is_never_weaker_than_any_member_state_by_state(reach):
         from rgcrl_trl.attacks import StrongestAttack
         StrongestAttack(actor, **budget, members={
             "w": make_attack("whitebox", actor, delta_m=0.1, delta_a=0.002)})
+
+
+# --------------------------------------------------------------------------- the set's plumbing
+def test_perturbation_set_builds_on_the_requested_device_and_dtype():
+    """Every tensor the set builds lands on the device and dtype asked for. The meta device
+    stands in for an accelerator: a tensor left on the CPU shows up (or fails to mix)."""
+    from rgcrl_trl.attacks.perturbation import sample_l1_vertices
+    P = PerturbationSet(0.1, 0.05)
+    assert P.radius_vector((4,), device="meta").device.type == "meta"
+    assert P.radii((4,), device="meta").device.type == "meta"
+    assert P.is_feasible(torch.zeros(3, 8, device="meta"), (4,)).device.type == "meta"
+    for vertices in (False, True):
+        draw = P.sample(3, (4,), vertices=vertices, device="meta")
+        assert draw.device.type == "meta" and draw.shape == (3, 8)
+        seeded = P.sample(3, (4,), vertices=vertices, dtype=torch.float64,
+                          generator=torch.Generator().manual_seed(0))
+        assert seeded.dtype == torch.float64
+    assert sample_l1_vertices((5,), 3, 0.2, device="meta").device.type == "meta"
+    assert P.radius_vector((4,), dtype=torch.float64).dtype == torch.float64
+    assert P.radii((4,), dtype=torch.float64).dtype == torch.float64
+
+
+def test_vertex_draws_are_the_documented_formula():
+    """``sample_l1_vertices``: coordinate ``floor(u_0 d)``, sign ``-`` iff ``u_1 < 0.5``, from
+    one ``rand(*shape, 2)`` in the requested dtype; it also draws without a generator."""
+    from rgcrl_trl.attacks.perturbation import sample_l1_vertices
+    d, r = 7, 0.3
+    out = sample_l1_vertices((64,), d, r, generator=torch.Generator().manual_seed(3),
+                             dtype=torch.float64)
+    u = torch.rand(64, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    expected = torch.zeros(64, d, dtype=torch.float64)
+    for n in range(64):
+        expected[n, int(u[n, 0] * d)] = -r if u[n, 1] < 0.5 else r
+    assert torch.equal(out, expected)
+    free = sample_l1_vertices((5,), 3, 0.2)           # the global RNG
+    assert free.shape == (5, 3) and torch.equal((free != 0).sum(-1), torch.ones(5, dtype=torch.long))
+    torch.testing.assert_close(free.abs().sum(-1), torch.full((5,), 0.2))
+
+
+def test_sample_draws_inside_by_default_and_passes_boundary_vertices_and_generator_on():
+    P = PerturbationSet(0.1, 0.05)
+    radii = P.radii((6,))
+    inside = P.norms(P.sample(256, (6,), generator=torch.Generator().manual_seed(0)), (6,))
+    assert (inside < radii * (1 - 1e-3)).float().mean() > 0.9   # uniform in the ball: rarely on it
+    on = P.norms(P.sample(256, (6,), boundary=True, generator=torch.Generator().manual_seed(0)), (6,))
+    torch.testing.assert_close(on, radii.expand(256, 2))
+    draws = [P.sample(16, (6,), vertices=True, generator=torch.Generator().manual_seed(s))
+             for s in (5, 5, 6)]
+    assert torch.equal(draws[0], draws[1]) and not torch.equal(draws[0], draws[2])
+    assert torch.equal((draws[0] != 0).sum(-1), torch.full((16,), 2))   # one vertex per ball
+    default = P.sample(256, (6,), generator=torch.Generator().manual_seed(0))
+    assert ((default != 0).sum(-1) > 2).all()                          # not vertices
+
+
+def test_vertex_oracle_sends_a_zero_gradient_to_plus_r_e1():
+    P = PerturbationSet(0.1, 0.05)
+    v = P.vertex_oracle(torch.zeros(2, 8), (4,))
+    expected = torch.zeros(2, 8)
+    expected[:, 0], expected[:, 4] = 0.1, 0.05
+    assert torch.equal(v, expected)
+
+
+def test_set_methods_take_leading_dims():
+    """``(*N, size)`` inputs give what the flattened ``(N, size)`` ones give, reshaped."""
+    g = torch.Generator().manual_seed(0)
+    P = PerturbationSet(0.1, 0.05)
+    grad = torch.randn(2, 3, 8, generator=g)
+    flat = P.vertex_oracle(grad.reshape(6, 8), (4,)).reshape(2, 3, 8)
+    assert torch.equal(P.vertex_oracle(grad, (4,)), flat)
+    delta = torch.cat([flat[:, :2], 1.5 * flat[:, 2:]], 1)     # the third row outside
+    feasible = P.is_feasible(delta, (4,))
+    assert feasible.shape == (2, 3)
+    assert torch.equal(feasible, torch.tensor([[True, True, False]] * 2))
+    two = PerturbationSet(0.1, 0.05, keys=["a", "b"])
+    per_block = torch.randn(2, 3, 4, generator=g)
+    expanded = two.block_expand(per_block, (2, 3))
+    assert torch.equal(expanded, two.block_expand(per_block.reshape(6, 4), (2, 3)).reshape(2, 3, 10))
+    assert torch.equal(expanded[..., 4:7], per_block[..., 2:3].expand(2, 3, 3))
