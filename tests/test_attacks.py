@@ -838,13 +838,17 @@ def test_vertex_draws_are_the_documented_formula():
     one ``rand(*shape, 2)`` in the requested dtype; it also draws without a generator."""
     from rgcrl_trl.attacks.perturbation import sample_l1_vertices
     d, r = 7, 0.3
-    out = sample_l1_vertices((64,), d, r, generator=torch.Generator().manual_seed(3),
+    out = sample_l1_vertices((8, 8), d, r, generator=torch.Generator().manual_seed(3),
                              dtype=torch.float64)
-    u = torch.rand(64, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
-    expected = torch.zeros(64, d, dtype=torch.float64)
-    for n in range(64):
-        expected[n, int(u[n, 0] * d)] = -r if u[n, 1] < 0.5 else r
+    u = torch.rand(8, 8, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    expected = torch.zeros(8, 8, d, dtype=torch.float64)
+    for m in range(8):
+        for n in range(8):
+            expected[m, n, int(u[m, n, 0] * d)] = -r if u[m, n, 1] < 0.5 else r
     assert torch.equal(out, expected)
+    seeded = sample_l1_vertices((5,), 3, 0.2, generator=torch.Generator().manual_seed(3),
+                                device="meta")        # drawn on the generator's device, then moved
+    assert seeded.device.type == "meta"
     free = sample_l1_vertices((5,), 3, 0.2)           # the global RNG
     assert free.shape == (5, 3) and torch.equal((free != 0).sum(-1), torch.ones(5, dtype=torch.long))
     torch.testing.assert_close(free.abs().sum(-1), torch.full((5,), 0.2))
