@@ -893,3 +893,36 @@ def test_set_methods_take_leading_dims():
     expanded = two.block_expand(per_block, (2, 3))
     assert torch.equal(expanded, two.block_expand(per_block.reshape(6, 4), (2, 3)).reshape(2, 3, 10))
     assert torch.equal(expanded[..., 4:7], per_block[..., 2:3].expand(2, 3, 3))
+
+
+def test_projection_sums_many_large_active_entries_in_float64():
+    """All 40 entries near 100 and active: their float32 sum would put theta ~1e-5 off,
+    far more than the float64 solution's error (checked against the bisection reference)."""
+    g = torch.Generator().manual_seed(1)
+    signs = torch.where(torch.rand(4, 40, generator=g) < 0.5, -1.0, 1.0)
+    x = (100 + 1e-3 * torch.randn(4, 40, generator=g)) * signs
+    w = project_l1_ball(x, 0.002)
+    for i in range(4):
+        torch.testing.assert_close(w[i].double(), _bisection_projection(x[i], 0.002),
+                                   atol=1e-9, rtol=0)
+
+
+def test_set_errors_name_the_problem():
+    P = PerturbationSet(0.1, 0.05)
+    with pytest.raises(ValueError, match=r"^got 2 feature sizes for keys \['observation'\]$"):
+        P.block_sum(torch.zeros(2, 8), (2, 2))
+    with pytest.raises(ValueError, match=r"^project_l1_ball: x holds non-finite values"):
+        project_l1_ball(torch.tensor([[float("inf"), 1.0]]), 1.0)
+
+
+def test_block_sums_projection_and_zeros_take_leading_dims_devices_and_dtypes():
+    g = torch.Generator().manual_seed(0)
+    one, two = PerturbationSet(0.1, 0.05), PerturbationSet(0.1, 0.05, keys=["a", "b"])
+    for P, dims in ((one, (4,)), (two, (2, 3))):
+        x = torch.randn(2, 3, P.size(dims), generator=g)
+        flat = x.reshape(6, -1)
+        assert torch.equal(P.block_sum(x, dims), P.block_sum(flat, dims).reshape(2, 3, -1))
+        torch.testing.assert_close(P.block_sum(x, dims)[..., 0], x[..., :dims[0]].sum(-1))
+        assert torch.equal(P.project(x, dims), P.project(flat, dims).reshape(x.shape))
+    zeros = one.zeros(3, (4,), device="meta", dtype=torch.float64)
+    assert zeros.device.type == "meta" and zeros.dtype == torch.float64 and zeros.shape == (3, 8)
