@@ -911,7 +911,8 @@ def test_set_errors_name_the_problem():
     P = PerturbationSet(0.1, 0.05)
     with pytest.raises(ValueError, match=r"^got 2 feature sizes for keys \['observation'\]$"):
         P.block_sum(torch.zeros(2, 8), (2, 2))
-    with pytest.raises(ValueError, match=r"^project_l1_ball: x holds non-finite values"):
+    with pytest.raises(ValueError, match=r"^project_l1_ball: x holds non-finite values \(inf or "
+                                         r"nan\); the projection of such a point is undefined$"):
         project_l1_ball(torch.tensor([[float("inf"), 1.0]]), 1.0)
 
 
@@ -926,3 +927,21 @@ def test_block_sums_projection_and_zeros_take_leading_dims_devices_and_dtypes():
         assert torch.equal(P.project(x, dims), P.project(flat, dims).reshape(x.shape))
     zeros = one.zeros(3, (4,), device="meta", dtype=torch.float64)
     assert zeros.device.type == "meta" and zeros.dtype == torch.float64 and zeros.shape == (3, 8)
+
+
+def test_ball_draws_are_the_documented_formula():
+    """``sample_l1_ball``: ``E = -log(1 - u)`` from one ``rand(*shape, 2 d + 1)`` in the
+    requested dtype, magnitudes ``E_1..E_d / (E_1 + .. + E_{d+1})`` (``/ (E_1 + .. + E_d)`` on
+    the boundary), sign ``-`` iff ``u_{d+1+i} < 0.5``; it also draws without a generator."""
+    d, r = 5, 0.3
+    for boundary in (False, True):
+        out = sample_l1_ball((4, 6), d, r, generator=torch.Generator().manual_seed(2),
+                             boundary=boundary, dtype=torch.float64)
+        u = torch.rand(4, 6, 2 * d + 1, generator=torch.Generator().manual_seed(2),
+                       dtype=torch.float64)
+        e = -torch.log1p(-u[..., :d + 1])
+        denom = e[..., :d].sum(-1, keepdim=True) if boundary else e.sum(-1, keepdim=True)
+        expected = torch.where(u[..., d + 1:] < 0.5, -1.0, 1.0) * e[..., :d] / denom * r
+        torch.testing.assert_close(out, expected, rtol=1e-12, atol=0)
+    free = sample_l1_ball((5,), 3, 0.2, boundary=True)    # the global RNG
+    torch.testing.assert_close(free.abs().sum(-1), torch.full((5,), 0.2))
