@@ -945,3 +945,26 @@ def test_ball_draws_are_the_documented_formula():
         torch.testing.assert_close(out, expected, rtol=1e-12, atol=0)
     free = sample_l1_ball((5,), 3, 0.2, boundary=True)    # the global RNG
     torch.testing.assert_close(free.abs().sum(-1), torch.full((5,), 0.2))
+
+
+def test_set_defaults_and_block_layout():
+    """The default budgets, and ``blocks``: per key a multiplicative then an additive block,
+    laid end to end (three keys of different sizes)."""
+    from rgcrl_trl.attacks.perturbation import Block
+    default = PerturbationSet()
+    assert (default.delta_m, default.delta_a, default.keys) == (0.05, 0.01, ["observation"])
+    P = PerturbationSet(0.1, 0.05, keys=["a", ("n", "b"), "c"])
+    assert P.blocks((2, 3, 1)) == [
+        Block("a", "m", 0, 2, 0.1), Block("a", "a", 2, 4, 0.05),
+        Block(("n", "b"), "m", 4, 7, 0.1), Block(("n", "b"), "a", 7, 10, 0.05),
+        Block("c", "m", 10, 11, 0.1), Block("c", "a", 11, 12, 0.05)]
+    with pytest.raises(ValueError, match=r"^got 2 feature sizes for keys \['observation'\]$"):
+        default.blocks((2, 2))
+
+
+def test_ball_draws_take_a_radius_per_draw_and_the_device_asked_for():
+    radius = torch.rand(4, 6, generator=torch.Generator().manual_seed(0)) + 0.1
+    on = sample_l1_ball((4, 6), 3, radius, boundary=True, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(on.abs().sum(-1), radius)
+    moved = sample_l1_ball((5,), 3, 0.2, generator=torch.Generator().manual_seed(3), device="meta")
+    assert moved.device.type == "meta" and moved.shape == (5, 3)
