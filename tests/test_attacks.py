@@ -968,3 +968,14 @@ def test_ball_draws_take_a_radius_per_draw_and_the_device_asked_for():
     torch.testing.assert_close(on.abs().sum(-1), radius)
     moved = sample_l1_ball((5,), 3, 0.2, generator=torch.Generator().manual_seed(3), device="meta")
     assert moved.device.type == "meta" and moved.shape == (5, 3)
+
+
+def test_set_refuses_bad_budgets_and_keys_naming_them():
+    with pytest.raises(ValueError, match=r"^delta_m must be a finite number >= 0, got -1$"):
+        PerturbationSet(delta_m=-1)
+    with pytest.raises(ValueError, match=r"^delta_a must be a finite number >= 0, got nan$"):
+        PerturbationSet(delta_a=float("nan"))
+    with pytest.raises(ValueError, match=r"^keys must name at least one observation key$"):
+        PerturbationSet(keys=[])
+    with pytest.raises(ValueError, match=r"^keys must be distinct, got \['a', 'a'\]$"):
+        PerturbationSet(keys=["a", "a"])
