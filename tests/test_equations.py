@@ -409,6 +409,18 @@ def test_policy_divergence_is_eq4_for_any_tensordict_policy_in_its_mode(kind):
     torch.testing.assert_close(noisy(td, perturbed), 3 * want)
 
 
+def test_policy_divergence_calls_a_plain_module_on_its_tensors():
+    """A plain TensorDictModule writing only the action is called on its tensors (no
+    tensordict built per call: its TensorDictModule-level hooks never fire); any other
+    policy goes through its tensordict."""
+    td = TensorDict(observation=torch.ones(2, 4), desired_goal=torch.ones(2, 3), batch_size=[2])
+    for kind, through_tensordict in (("plain", 0), ("sequence", 2), ("two_outputs", 2)):
+        policy, calls = _policies()[kind], []
+        policy.register_forward_pre_hook(lambda *args: calls.append(1))
+        PolicyDivergence(policy)(td, {"observation": td["observation"] + 0.1})
+        assert len(calls) == through_tensordict, kind
+
+
 # ------------------------------------------------------------------ the goal reward
 def test_goal_reward_and_success_at_and_around_the_threshold():
     """panda-gym's definitions: reward = -(d > threshold) (sparse) or -d (dense), success =
