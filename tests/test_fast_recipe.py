@@ -70,3 +70,19 @@ def test_a_run_stopped_after_its_first_epoch_resumes_to_the_same_weights(referen
     curve = lambda path: [{k: v for k, v in row.items() if not k.startswith("time/")}  # noqa: E731
                           for row in json.loads(path.read_text())["curve"]]
     assert curve(run / "summary.json") == curve(reference / "summary.json")
+
+
+def test_evaluating_less_often_changes_nothing_that_is_learned(reference, tmp_path):
+    """The per-epoch evaluation has its own env and attack generator: testing every second
+    epoch (the tuned protocol's ``eval.every_epochs=2``) trains the same weights and dual
+    variable as testing every epoch, and its curve is the reference's even epochs."""
+    recipe = load_recipe("rgcrl")
+    assert recipe.main([*RUN, f"logger.out_dir={tmp_path}", "eval.every_epochs=2"]).completed
+    ref = load_checkpoint(reference / "checkpoint.pt")
+    got = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert got["counters"] == ref["counters"]
+    for key in ref["loss"]:
+        assert torch.equal(got["loss"][key], ref["loss"][key]), key
+    rows = lambda path: [{k: v for k, v in row.items() if not k.startswith("time/")}  # noqa: E731
+                         for row in json.loads(path.read_text())["curve"]]
+    assert rows(tmp_path / "run" / "summary.json") == rows(reference / "summary.json")[1:]

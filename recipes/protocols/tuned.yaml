@@ -11,6 +11,9 @@ replay:
 collector:                 # (paper protocol: 256); it learned PickAndPlace as well as 1024 x 12 (docs/tuned.md)
   learning_steps: 3        # at 2.5x the wall-clock rate (docs/benchmarks_overlap.md)
   overlap: true            # collection in a worker process, one episode of policy lag (rgcrl_trl/collection.py)
+eval:
+  every_epochs: 2          # the per-epoch test (10 clean + 10 attacked episodes) took 23-29 % of a run's wall time
+                           # (summary.json's eval_time_s); it changes nothing that is learned (tests/test_fast_recipe.py)
 skip_for:                  # settings a method does not have, left at its own config's value
   sac_her: [optim.action_l2]   # the penalty keeps a deterministic actor off the tanh bounds; SAC's actor
                                # is stochastic and its entropy term does that
