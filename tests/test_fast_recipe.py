@@ -17,6 +17,12 @@ RUN = ["collector.epochs=2", "collector.episodes_per_epoch=1", "collector.learni
        "checkpoint.every_epochs=1", "logger.exp_name=run"]
 
 
+def curve_rows(summary_path):
+    """A run's per-epoch curve without its wall-clock ``time/`` fields."""
+    return [{k: v for k, v in row.items() if not k.startswith("time/")}
+            for row in json.loads(summary_path.read_text())["curve"]]
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     out = tmp_path_factory.mktemp("ref")
@@ -67,9 +73,7 @@ def test_a_run_stopped_after_its_first_epoch_resumes_to_the_same_weights(referen
     assert ref["loss"].keys() == got["loss"].keys()
     for key in ref["loss"]:
         assert torch.equal(got["loss"][key], ref["loss"][key]), key
-    curve = lambda path: [{k: v for k, v in row.items() if not k.startswith("time/")}  # noqa: E731
-                          for row in json.loads(path.read_text())["curve"]]
-    assert curve(run / "summary.json") == curve(reference / "summary.json")
+    assert curve_rows(run / "summary.json") == curve_rows(reference / "summary.json")
 
 
 def test_evaluating_less_often_changes_nothing_that_is_learned(reference, tmp_path):
@@ -83,6 +87,5 @@ def test_evaluating_less_often_changes_nothing_that_is_learned(reference, tmp_pa
     assert got["counters"] == ref["counters"]
     for key in ref["loss"]:
         assert torch.equal(got["loss"][key], ref["loss"][key]), key
-    rows = lambda path: [{k: v for k, v in row.items() if not k.startswith("time/")}  # noqa: E731
-                         for row in json.loads(path.read_text())["curve"]]
-    assert rows(tmp_path / "run" / "summary.json") == rows(reference / "summary.json")[1:]
+    got_curve = curve_rows(tmp_path / "run" / "summary.json")
+    assert got_curve == curve_rows(reference / "summary.json")[1:]
