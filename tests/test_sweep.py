@@ -626,3 +626,28 @@ def test_policies_evaluates_released_files_and_trains_nothing(tmp_path, monkeypa
         with pytest.raises(SystemExit):
             sweep.main([*grid, *policies, *extra])
         assert msg in capsys.readouterr().err
+
+
+def test_a_runs_record_is_kept_as_soon_as_it_is_evaluated(tmp_path, capsys, monkeypatch):
+    """With --records, a sweep stopped after its first run (here: the second run's training
+    raises, as a sweep killed mid-run never reaches its end) has already kept that run's record."""
+    settings = EvalSettings(episodes=2, budget_scales=(1.0,))
+    out, records = tmp_path / "runs", tmp_path / "records"
+    runs = [Run("td3_her", "Reach", s, out) for s in (0, 1)]
+    runner = FakeRunner(settings)
+    runner.runs = runs
+
+    def stopped_at_the_second_run(cmd, log, after=0):
+        if "logger.exp_name=td3_her_Reach_s1" in cmd:
+            raise KeyboardInterrupt
+        return runner(cmd, log, after)
+
+    argv = ["--methods", "td3_her", "--tasks", "Reach", "--seeds", "0,1", "--out", str(out),
+            "--episodes", "2", "--budget-scales", "1", "--records", str(records)]
+    monkeypatch.setattr("rgcrl_trl.sweep.execute.run_command", stopped_at_the_second_run)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.main(argv)
+    assert (records / "td3_her_Reach_s0" / "eval_mixed.json").read_bytes() == \
+        runs[0].eval_json("mixed").read_bytes()
+    assert not (records / "td3_her_Reach_s1").exists()
+    assert "td3_her_Reach_s0: record" in capsys.readouterr().out

@@ -206,7 +206,12 @@ def main(argv=None) -> int:
         if args.ray and jobs:
             status = execute_ray(jobs, settings, args.ray, workers=args.workers)
         elif jobs:
-            status = execute_local(jobs, settings, workers=args.workers)
+            keep = None
+            if args.records:   # each run's record as soon as it is evaluated
+                def keep(run: Run) -> None:
+                    for note in save_records([run], settings, args.records):
+                        print(f"[sweep] {note}", flush=True)
+            status = execute_local(jobs, settings, workers=args.workers, on_done=keep)
     if args.records:  # before the report: a run finished just now is kept at once
         for note in save_records(runs, settings, args.records):
             print(f"[sweep] {note}", flush=True)

@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from .planning import ROOT, EvalSettings, Job, _eval_command
+from .planning import ROOT, EvalSettings, Job, Run, _eval_command
 
 
 def run_command(cmd: Sequence[str], log: str, after: int = 0) -> int:
@@ -44,10 +44,13 @@ def _resolve(job: Job, settings: EvalSettings) -> Callable[[str, list[str] | Non
 
 
 def execute_local(jobs: Sequence[Job], settings: EvalSettings, *, workers: int = 1,
-                  runner: Callable[[Sequence[str], str], int] | None = None) -> dict[str, int]:
+                  runner: Callable[[Sequence[str], str], int] | None = None,
+                  on_done: Callable[[Run], None] | None = None) -> dict[str, int]:
     """Run the jobs on a pool of ``workers`` threads, each driving its run's subprocesses in
     order; returns ``{"<run>.<step>": exit status}`` (-1: not run, the previous step failed).
-    ``runner(cmd, log)`` runs one command (default :func:`run_command`)."""
+    ``runner(cmd, log)`` runs one command (default :func:`run_command`); ``on_done(run)`` is
+    called as soon as all of a run's steps exited 0, before the other jobs end (the sweep
+    keeps the run's record there, so that a sweep stopped later loses none of it)."""
     runner = runner or run_command
     def one(job: Job) -> dict[str, int]:
         status, command = {}, _resolve(job, settings)
@@ -59,6 +62,8 @@ def execute_local(jobs: Sequence[Job], settings: EvalSettings, *, workers: int =
             print(f"[sweep] {key}: start (log {log})", flush=True)
             status[key] = runner(command(step, cmd), log)
             print(f"[sweep] {key}: exit {status[key]}", flush=True)
+        if on_done is not None and all(v == 0 for v in status.values()):
+            on_done(job.run)
         return status
 
     out: dict[str, int] = {}
