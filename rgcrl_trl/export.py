@@ -112,7 +112,7 @@ Trained actors (with their input normaliser and config) of the Table II runs, sm
 keep in the repository. Load one with `rgcrl_trl.evaluate.load_policy(path)` or test it with
 `python -m rgcrl_trl.evaluate models/<task>/<method>_s<seed>.pt --attack mixed` (both read it
 with `torch.load(weights_only=True)`). Written by `python -m rgcrl_trl.export`; this table by
-`python -m rgcrl_trl.export --index models`. The figures are the run's Table II evaluation
+`python -m rgcrl_trl.export --index INDEX_DIR`. The figures are the run's Table II evaluation
 (100 test episodes, test seed 123456 + seed, the attack of `recipes/config_<method>.yaml` at
 the time of export; robustness = mean over steps of Eq. 4). A `*_partial.pt` file holds the
 networks of a run that had not finished (its `state.pt`; the env steps say how far): not a
@@ -125,7 +125,9 @@ adversaries (`recipes/adversary.py`, method `adversary`, trained by
 with `--attack learned:<file>` at the budget scale it was trained at.
 `ablations/<name>/<task>/<method>_s<seed>.pt` are runs outside the Table II protocol (the
 setting `<name>` changed; docs/results.md has each one's command): not Table II policies, and
-`--policies models` does not read them. Table II from these files
+`--policies models` does not read them. `tuned/<task>/<method>_s<seed>.pt` are the runs of
+Table II at the tuned protocol (`protocol=tuned`, docs/table2/tuned; their own index is
+`tuned/README.md`). Table II from these files
 with your checkout's code, without training: `python -m rgcrl_trl.sweep --policies models
 --tasks Reach,Push --seeds 0,1,2,3,4 --out runs/released --episodes 100` (docs/evaluation.md).
 
@@ -154,7 +156,8 @@ def write_index(models_dir: str | Path) -> Path:
                     f"| `{m['commit']}` | {steps} | {f('clean_success')} "
                     f"| {f('attacked_success')} | {f('robustness', '{:.4f}')} | {budget} |")
     out = root / "README.md"
-    out.write_text(INDEX_HEAD + "\n".join(rows) + "\n")
+    head = INDEX_HEAD.replace("INDEX_DIR", Path(models_dir).as_posix())
+    out.write_text(head + "\n".join(rows) + "\n")
     return out
 
 

@@ -490,7 +490,9 @@ def test_a_run_resumed_without_its_buffer_refills_it_before_learning_again(tmp_p
                         commit="abc1234")
     assert meta[REPLAY_DROPPED] == old[REPLAY_DROPPED] == summary[REPLAY_DROPPED]
     assert torch.load(models / "Reach" / "td3_her_s0.pt", weights_only=True)[REPLAY_DROPPED]
-    assert "| 400 (buffer dropped at 200) |" in write_index(models).read_text()
+    index = write_index(models).read_text()
+    assert "| 400 (buffer dropped at 200) |" in index
+    assert f"--index {models.as_posix()}`" in index   # the command that rewrites this index
     # an exact resume of a run that kept its buffer never refills, whatever the setting
     done = recipe.main([*base, "resume=true", "collector.epochs=5", "replay.refill_transitions=100"])
     out = capsys.readouterr().out
