@@ -156,7 +156,7 @@ def write_index(models_dir: str | Path) -> Path:
                     f"| `{m['commit']}` | {steps} | {f('clean_success')} "
                     f"| {f('attacked_success')} | {f('robustness', '{:.4f}')} | {budget} |")
     out = root / "README.md"
-    head = INDEX_HEAD.replace("INDEX_DIR", Path(models_dir).as_posix())
+    head = INDEX_HEAD.replace("INDEX_DIR", root.as_posix())
     out.write_text(head + "\n".join(rows) + "\n")
     return out
 
