@@ -1,0 +1,130 @@
+"""The Table II tables written into the README and ``docs/results.md`` are the sweep's reports.
+
+Both tables are copied into the docs by hand from the reports' CSVs: the paper protocol's
+``docs/table2/table2.csv``; the tuned protocol's ``docs/table2/tuned/table2.csv`` (mixed
+attack) and ``docs/table2/tuned/strongest/table2.csv``. Every cell must match its CSV row to
+the printed precision, the paper's values must be :data:`PAPER_TABLE2`'s, a cell that reads
+"not run" must have no row, and the bold f must be the lowest.
+"""
+import csv
+import re
+from pathlib import Path
+
+import pytest
+
+from rgcrl_trl.sweep.pool import LABELS, PAPER_TABLE2
+
+ROOT = Path(__file__).resolve().parents[1]
+TASKS = ("Reach", "Push", "PickAndPlace")
+NUMBER = r"(\d+\.\d+)(?: ± (\d+\.\d+))?"
+CELL = re.compile(rf"^(?P<ours>not run(?: yet)?|{NUMBER}(?: / {NUMBER})?) \({NUMBER}\)$")
+
+
+def section_table(path: Path, heading: str) -> list[list[str]]:
+    """The cells of the first markdown table under ``heading``, header and rule dropped."""
+    lines = path.read_text().splitlines()
+    start = lines.index(heading)
+    rows = []
+    for line in lines[start + 1:]:
+        if line.startswith("## "):
+            break
+        if line.startswith("|"):
+            rows.append([c.strip() for c in line.strip().strip("|").split("|")])
+        elif rows:
+            break
+    assert rows, f"no table under {heading!r} in {path}"
+    assert rows[0][2:] == [LABELS[m] for m in LABELS], rows[0]
+    return rows[2:]
+
+
+def parse_cell(cell: str) -> dict:
+    """``{bold, run, ours: [(mean, std|None), ...], paper: (mean, std|None)}`` of one cell."""
+    bold = cell.startswith("**")
+    match = CELL.match(cell.replace("**", ""))
+    assert match, f"unreadable cell {cell!r}"
+    g = match.groups()
+    pair = lambda m, s: (float(m), None if s is None else float(s))
+    ours = [] if g[0].startswith("not run") else [pair(g[1], g[2])]
+    if g[3] is not None:
+        ours.append(pair(g[3], g[4]))
+    return {"bold": bold, "run": bool(ours), "ours": ours, "paper": pair(g[5], g[6])}
+
+
+def by_task_metric(rows: list[list[str]]) -> dict:
+    """``{(task, metric): {method: cell}}``; a blank task cell continues the row above."""
+    out, task = {}, None
+    for row in rows:
+        task = row[0] or task
+        out[(task, row[1].lower())] = dict(zip(LABELS, row[2:]))
+    return out
+
+
+def read_report(path: Path) -> dict:
+    with open(path) as f:
+        return {(r["task"], r["method"]): r for r in csv.DictReader(f)}
+
+
+def fmt(x) -> str:
+    return f"{float(x):.3f}"
+
+
+def check_table(table: dict, reports: list[dict], with_std: bool):
+    """Every cell against its reports (mixed first, then ``strongest`` where given)."""
+    assert {t for t, _ in table} == set(TASKS)
+    for (task, metric), cells in table.items():
+        if metric == "seeds":
+            for method, cell in cells.items():
+                row = reports[0].get((task, method))
+                assert cell == (row["seeds"] if row else "0"), (task, method, cell)
+            continue
+        key = {"success": "success", "f": "robustness"}[metric]
+        parsed = {m: parse_cell(c) for m, c in cells.items()}
+        for method, p in parsed.items():
+            where = (task, metric, method)
+            paper_mean, paper_std = PAPER_TABLE2[(task, method)][key]
+            assert fmt(p["paper"][0]) == fmt(paper_mean), where
+            if with_std:
+                assert fmt(p["paper"][1]) == fmt(paper_std), where
+            rows = [r.get((task, method)) for r in reports]
+            assert p["run"] == (rows[0] is not None), where
+            if not p["run"]:
+                continue
+            assert len(p["ours"]) == len(reports), where
+            for (mean, std), row in zip(p["ours"], rows):
+                assert row is not None, where
+                assert fmt(mean) == fmt(row[key]), (where, mean, row[key])
+                if with_std:
+                    assert fmt(std) == fmt(row[f"{key}_std"]), (where, std)
+        means = {m: p["ours"][0][0] for m, p in parsed.items() if p["run"]}
+        bold = {m for m, p in parsed.items() if p["bold"]}
+        if metric == "f":
+            assert bold == {m for m, v in means.items() if v == min(means.values())}, (task, bold)
+        else:
+            assert all(means[m] == max(means.values()) for m in bold), (task, bold)
+
+
+PAPER = ROOT / "docs/table2/table2.csv"
+TUNED = [ROOT / "docs/table2/tuned/table2.csv", ROOT / "docs/table2/tuned/strongest/table2.csv"]
+
+
+@pytest.mark.parametrize("doc,with_std", [("README.md", False), ("docs/results.md", True)])
+def test_paper_protocol_table_is_the_report(doc, with_std):
+    table = by_task_metric(section_table(ROOT / doc, "## " + (
+        "Results: Table II (paper protocol)" if doc == "README.md" else "Table II (paper protocol)")))
+    check_table(table, [read_report(PAPER)], with_std)
+
+
+def test_tuned_protocol_tables_are_the_reports_and_agree():
+    readme = section_table(ROOT / "README.md", "## Table II (tuned protocol)")
+    results = section_table(ROOT / "docs/results.md", "## Table II (tuned protocol)")
+    assert readme == results
+    check_table(by_task_metric(readme), [read_report(p) for p in TUNED], with_std=False)
+
+
+def test_a_wrong_cell_is_caught():
+    table = by_task_metric(section_table(ROOT / "README.md", "## Table II (tuned protocol)"))
+    reports = [read_report(p) for p in TUNED]
+    cells = table[("Reach", "f")]
+    cells["td3_her"] = cells["td3_her"].replace("0.0", "0.9", 1)
+    with pytest.raises(AssertionError):
+        check_table(table, reports, with_std=False)
