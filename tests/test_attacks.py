@@ -277,8 +277,8 @@ def test_gp_posterior_matches_gpytorch():
 
 
 def test_blackbox_default_picks_are_pinned():
-    """Seed 7 picks the vertices recorded before Algorithm 1 was merged into one loop
-    (2026-12-16): a refactor of the default path must not change what it finds. Code per
+    """Seed 7 picks the vertices the default path of Algorithm 1 found when they were
+    recorded: a refactor of that path must not change what it finds. Code per
     state and ball: +-(coordinate + 1), the sign of the vertex."""
     actor, _ = small_policy(6, 3, 2, hidden=16)
     bb = BlackBoxAttack(actor, 0.2, 0.1, seed=7)
