@@ -6,13 +6,12 @@ attack) and ``docs/table2/tuned/strongest/table2.csv``. Every cell must match it
 the printed precision, the paper's values must be :data:`PAPER_TABLE2`'s, a cell that reads
 "not run" must have no row, and the bold f must be the lowest.
 """
-import csv
 import re
 from pathlib import Path
 
 import pytest
 
-from rgcrl_trl.sweep.pool import LABELS, PAPER_TABLE2
+from rgcrl_trl.sweep.pool import LABELS, PAPER_TABLE2, read_csv
 
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = ("Reach", "Push", "PickAndPlace")
@@ -60,8 +59,7 @@ def by_task_metric(rows: list[list[str]]) -> dict:
 
 
 def read_report(path: Path) -> dict:
-    with open(path) as f:
-        return {(r["task"], r["method"]): r for r in csv.DictReader(f)}
+    return {(r["task"], r["method"]): r for r in read_csv(path)}
 
 
 def fmt(x) -> str:
@@ -75,7 +73,7 @@ def check_table(table: dict, reports: list[dict], with_std: bool):
         if metric == "seeds":
             for method, cell in cells.items():
                 row = reports[0].get((task, method))
-                assert cell == (row["seeds"] if row else "0"), (task, method, cell)
+                assert cell == (str(row["seeds"]) if row else "0"), (task, method, cell)
             continue
         key = {"success": "success", "f": "robustness"}[metric]
         parsed = {m: parse_cell(c) for m, c in cells.items()}
@@ -107,10 +105,12 @@ PAPER = ROOT / "docs/table2/table2.csv"
 TUNED = [ROOT / "docs/table2/tuned/table2.csv", ROOT / "docs/table2/tuned/strongest/table2.csv"]
 
 
-@pytest.mark.parametrize("doc,with_std", [("README.md", False), ("docs/results.md", True)])
-def test_paper_protocol_table_is_the_report(doc, with_std):
-    table = by_task_metric(section_table(ROOT / doc, "## " + (
-        "Results: Table II (paper protocol)" if doc == "README.md" else "Table II (paper protocol)")))
+@pytest.mark.parametrize("doc,heading,with_std", [
+    ("README.md", "## Results: Table II (paper protocol)", False),
+    ("docs/results.md", "## Table II (paper protocol)", True),
+])
+def test_paper_protocol_table_is_the_report(doc, heading, with_std):
+    table = by_task_metric(section_table(ROOT / doc, heading))
     check_table(table, [read_report(PAPER)], with_std)
 
 
