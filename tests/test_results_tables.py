@@ -5,7 +5,11 @@ Both tables are copied into the docs by hand from the reports' CSVs: the paper p
 attack) and ``docs/table2/tuned/strongest/table2.csv``. Every cell must match its CSV row to
 the printed precision, the paper's values must be :data:`PAPER_TABLE2`'s, a cell that reads
 "not run" must have no row, and the bold f must be the lowest.
+
+The per-run table of ``docs/table2/tuned/README.md`` must be the records under
+``docs/table2/tuned/runs/``: one row per record, each figure its record's.
 """
+import json
 import re
 from pathlib import Path
 
@@ -128,3 +132,62 @@ def test_a_wrong_cell_is_caught():
     cells["td3_her"] = cells["td3_her"].replace("0.0", "0.9", 1)
     with pytest.raises(AssertionError):
         check_table(table, reports, with_std=False)
+
+
+RECORDS = ROOT / "docs/table2/tuned/runs"
+RUN_ROW = re.compile(
+    r"^\| `(?P<run>\w+_s\d+)` \| `(?P<commit>[0-9a-f]+)` \| (?P<clean>\d\.\d\d) \| "
+    r"(?P<s1>\d\.\d\d) / (?P<f1>\d\.\d{4}) \| (?:(?P<st_s>\d\.\d\d) / (?P<st_f>\d\.\d{4})|-) \| "
+    r"(?P<s16>\d\.\d\d) / (?P<f16>\d\.\d{3}) \|$")
+
+
+def run_rows(path: Path) -> dict:
+    """``{run: match}`` of the per-run table (the one whose header starts ``| run | commit |``)."""
+    lines = path.read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("| run | commit |"))
+    rows = {}
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        match = RUN_ROW.match(line)
+        assert match, f"unreadable row {line!r}"
+        rows[match["run"]] = match
+    return rows
+
+
+def check_run_row(row, record: Path) -> None:
+    """One row against its record, to the printed precision."""
+    def at(evaluation, scale):
+        return next(a for a in evaluation["attacked"] if a["scale"] == scale)
+
+    def close(text, value):
+        return abs(float(text) - value) <= 0.5 * 10 ** -len(text.split(".")[1]) + 1e-9
+
+    mixed = json.loads((record / "eval_mixed.json").read_text())
+    assert row["commit"] == json.loads((record / "summary.json").read_text())["commit"]
+    assert close(row["clean"], mixed["clean"]["success_rate"]), row["run"]
+    for scale, s, f in ((1.0, "s1", "f1"), (16.0, "s16", "f16")):
+        assert close(row[s], at(mixed, scale)["success_rate"]), (row["run"], scale)
+        assert close(row[f], at(mixed, scale)["robustness"]), (row["run"], scale)
+    strongest = record / "eval_strongest.json"
+    assert (row["st_s"] is not None) == strongest.exists(), row["run"]
+    if strongest.exists():
+        one = at(json.loads(strongest.read_text()), 1.0)
+        assert close(row["st_s"], one["success_rate"]), row["run"]
+        assert close(row["st_f"], one["robustness"]), row["run"]
+
+
+def test_tuned_per_run_table_is_the_records():
+    rows = run_rows(ROOT / "docs/table2/tuned/README.md")
+    assert sorted(rows) == sorted(d.name for d in RECORDS.iterdir() if d.is_dir())
+    for run, row in rows.items():
+        check_run_row(row, RECORDS / run)
+
+
+def test_a_wrong_run_row_is_caught():
+    run, row = next(iter(run_rows(ROOT / "docs/table2/tuned/README.md").items()))
+    wrong = f"/ {float(row['f1']) + 0.001:.4f} |"
+    line = row.string.replace(f"/ {row['f1']} |", wrong, 1)
+    assert wrong in line
+    with pytest.raises(AssertionError):
+        check_run_row(RUN_ROW.match(line), RECORDS / run)
