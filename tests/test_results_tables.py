@@ -1,8 +1,8 @@
 """The Table II tables written into the README and ``docs/results.md`` are the sweep's reports.
 
-Both tables are copied into the docs by hand from the reports' CSVs: the paper protocol's
-``docs/table2/table2.csv``; the tuned protocol's ``docs/table2/tuned/table2.csv`` (mixed
-attack) and ``docs/table2/tuned/strongest/table2.csv``. Every cell must match its CSV row to
+The paper protocol's table is copied into the docs from ``docs/table2/table2.csv``; the tuned
+protocol's is written by ``sota-check/tuned_tables.py`` from ``docs/table2/tuned/table2.csv``
+(mixed attack) and ``docs/table2/tuned/strongest/table2.csv``. Every cell must match its CSV row to
 the printed precision, the paper's values must be :data:`PAPER_TABLE2`'s, a cell that reads
 "not run" must have no row, and the bold f must be the lowest.
 
@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from test_recipes import load_module
 from rgcrl_trl.sweep.pool import LABELS, PAPER_TABLE2, read_csv
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -191,3 +192,17 @@ def test_a_wrong_run_row_is_caught():
     assert wrong in line
     with pytest.raises(AssertionError):
         check_run_row(RUN_ROW.match(line), RECORDS / run)
+
+
+def test_the_table_script_writes_what_the_docs_hold():
+    tables = load_module(ROOT / "sota-check/tuned_tables.py")
+    for doc, text in tables.updated_docs(ROOT).items():
+        assert doc.read_text() == text, f"{doc} is not what sota-check/tuned_tables.py writes"
+
+
+def test_the_table_script_refuses_a_run_not_tested_under_strongest():
+    tables = load_module(ROOT / "sota-check/tuned_tables.py")
+    mixed, strongest = (read_csv(ROOT / r) for r in tables.REPORTS)
+    dropped = [r for r in strongest if (r["task"], r["method"]) != ("Push", "rgcrl")]
+    with pytest.raises(ValueError, match="Push.*rgcrl.*strongest"):
+        tables.table2(mixed, dropped)
