@@ -115,13 +115,19 @@ def replace_table(text: str, after: str, table: list[str]) -> str:
     return "\n".join(lines[:start] + table + lines[end:]) + ("\n" if text.endswith("\n") else "")
 
 
-def updated_docs(root: Path = ROOT) -> dict[Path, str]:
-    """``{doc: its text with the tables written from the records}``."""
-    lines = table2(*(read_csv(root / r) for r in REPORTS))
-    out = {root / d: replace_table((root / d).read_text(), HEADING, lines) for d in TABLE2_DOCS}
+def tables(root: Path = ROOT) -> tuple[list[str], list[str]]:
+    """Table II (tuned) and the per-run table, from the reports and records under ``root``."""
+    return table2(*(read_csv(root / r) for r in REPORTS)), run_table(root / RECORDS)
+
+
+def updated_docs(root: Path = ROOT, written: tuple | None = None) -> dict[Path, str]:
+    """``{doc: its text with the tables written from the records}`` (``written``: the
+    :func:`tables` already built)."""
+    table2_lines, run_lines = written or tables(root)
+    out = {root / d: replace_table((root / d).read_text(), HEADING, table2_lines)
+           for d in TABLE2_DOCS}
     runs_doc = root / RUNS_DOC
-    out[runs_doc] = replace_table(runs_doc.read_text(), "| run | commit |",
-                                  run_table(root / RECORDS))
+    out[runs_doc] = replace_table(runs_doc.read_text(), "| run | commit |", run_lines)
     return out
 
 
@@ -132,22 +138,22 @@ def main(argv=None) -> int:
     mode.add_argument("--check", action="store_true", help="exit 1 if a doc is out of date")
     p.add_argument("--root", type=Path, default=ROOT, help="the repository to read and write")
     args = p.parse_args(argv)
-    docs = updated_docs(args.root)
+    written = tables(args.root)
+    if not (args.write or args.check):
+        print("\n".join(written[0]) + "\n\n" + "\n".join(written[1]))
+        return 0
+    docs = updated_docs(args.root, written)
     stale = [d for d, text in docs.items() if d.read_text() != text]
     if args.write:
         for doc in stale:
             doc.write_text(docs[doc])
         print(f"rewrote {[str(d.relative_to(args.root)) for d in stale] or 'nothing'}")
-    elif args.check:
+    else:
         if stale:
             print(f"out of date: {[str(d.relative_to(args.root)) for d in stale]}; "
                   f"run python sota-check/tuned_tables.py --write")
             return 1
         print("the tables are the records")
-    else:
-        print("\n".join(table2(*(read_csv(args.root / r) for r in REPORTS))))
-        print()
-        print("\n".join(run_table(args.root / RECORDS)))
     return 0
 
 
