@@ -86,3 +86,50 @@ def test_released_compare_reports_figures_and_changed_episodes(tmp_path, capsys)
     (models / "Push" / "rgcrl_s0.pt").unlink()
     with pytest.raises(SystemExit, match="no released policy .*rgcrl_s0.pt"):
         compare.main(argv)
+
+
+def _curve(successes, every=2, first_steps=5000):
+    """A curve with a test every ``every`` epochs of 2500 env steps."""
+    return [{"epoch": every * (i + 1), "env_steps": first_steps * (i + 1), "eval/success_rate": s}
+            for i, s in enumerate(successes)]
+
+
+def test_curve_marks_means_end_at_the_last_test_within_the_mark():
+    marks = script("sota-check/curve_marks.py")
+    curve = _curve([0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7])   # tests at 5 k ... 40 k
+    # the window of 10 epochs ending at 25 k holds the tests at 5-25 k; at 27 k the same
+    assert marks.mean_at(curve, 25_000, 10) == pytest.approx(0.2)
+    assert marks.mean_at(curve, 27_000, 10) == pytest.approx(0.2)
+    assert marks.mean_at(curve, 40_000, 4) == pytest.approx(0.65)   # the last two tests
+    assert marks.mean_at(curve, 45_000, 10) is None                  # past the curve's end
+
+
+def test_curve_marks_pass_needs_a_full_window():
+    marks = script("sota-check/curve_marks.py")
+    # one perfect test first: a window that is not yet 10 epochs long does not count
+    curve = _curve([1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.9, 1.0])
+    assert marks.passes_from(curve, 0.95, 10) == 35_000   # the tests at 15-35 k: mean 1.0
+    assert marks.passes_from(curve, 1.01, 10) is None
+    # a test every epoch: the first full window is the tenth test
+    every_epoch = [{"epoch": i + 1, "env_steps": 2500 * (i + 1), "eval/success_rate": 1.0}
+                   for i in range(12)]
+    assert marks.passes_from(every_epoch, 0.95, 10) == 25_000
+
+
+def test_curve_marks_prints_the_doc_row_and_refuses_bad_input(tmp_path, capsys):
+    marks = script("sota-check/curve_marks.py")
+    path = tmp_path / "progress.json"
+    path.write_text(json.dumps({"curve": _curve([0.5] * 4 + [1.0] * 6)}))
+    marks.main([str(path), "--at", "20k,50k,60k"])
+    out = capsys.readouterr().out.splitlines()
+    assert out == ["10-epoch clean mean at 20 k / 50 k / 60 k: 0.50 / 1.00 / -",
+                   "10-epoch clean mean >= 0.95 from: 45 k (curve to 50 k)"]
+    with pytest.raises(SystemExit):
+        marks.main([str(path), "--at", "20k,lots"])
+    assert "not an env-step count: 'lots'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        marks.main([str(path), "--threshold", "95"])
+    assert "--threshold must be in [0, 1], got 95.0" in capsys.readouterr().err
+    path.write_text(json.dumps({"curve": _curve([0.5, 0.5])[::-1]}))
+    with pytest.raises(SystemExit, match="epochs are not increasing"):
+        marks.main([str(path)])
