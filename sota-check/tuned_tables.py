@@ -12,6 +12,9 @@
   per record under ``docs/table2/tuned/runs/``: ``summary.json`` gives the commit,
   ``eval_mixed.json`` the clean, mixed 1x and mixed 16x figures, ``eval_strongest.json``
   (where the run was tested under ``strongest``) the ``strongest`` 1x figures.
+* the learning-speed table of the same doc (header ``| run | 10-epoch clean mean at``), one
+  row per Push and PickAndPlace record: the curve in its ``summary.json`` at the marks of
+  ``sota-check/curve_marks.py``, and from when its 10-epoch clean mean passes 0.95.
 
 Regenerate the reports with ``python -m rgcrl_trl.sweep ... --only-report`` first (the commands
 are in ``docs/table2/tuned/README.md``); this script reads only the files above.
@@ -26,12 +29,18 @@ from pathlib import Path
 from rgcrl_trl.sweep.pool import LABELS, PAPER_TABLE2, read_csv
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "sota-check"))
+import curve_marks  # noqa: E402
+
 TASKS = ("Reach", "Push", "PickAndPlace")
 HEADING = "## Table II (tuned protocol)"
 TABLE2_DOCS = ("README.md", "docs/results.md")
 REPORTS = ("docs/table2/tuned/table2.csv", "docs/table2/tuned/strongest/table2.csv")
 RUNS_DOC = "docs/table2/tuned/README.md"
 RECORDS = "docs/table2/tuned/runs"
+MARKS = (100_000, 200_000, 300_000, 400_000, 500_000, 700_000)
+SPEED_HEADER = ("| run | 10-epoch clean mean at " + " / ".join(f"{m // 1000} k" for m in MARKS)
+                + " | 10-epoch clean mean >= 0.95 from |")
 RUN_HEADER = ("| run | commit | clean success | mixed 1x: success / f | `strongest` 1x: success / f "
               "| mixed 16x: success / f (20 episodes) |")
 
@@ -100,6 +109,24 @@ def run_table(records: Path) -> list[str]:
     return lines
 
 
+def speed_table(records: Path) -> list[str]:
+    """The markdown lines of the learning-speed table: the Push and PickAndPlace records'
+    curves (``summary.json``), at :data:`MARKS` and where they pass 0.95."""
+    lines = [SPEED_HEADER, "| --- | --- | --- |"]
+    runs = sorted((d for d in records.iterdir() if d.is_dir()), key=_order)
+    for run_dir in runs:
+        if _order(run_dir)[0] == TASKS.index("Reach"):
+            continue
+        curve = json.loads((run_dir / "summary.json").read_text())["curve"]
+        curve_marks.check_curve(curve, str(run_dir / "summary.json"))
+        means = [curve_marks.mean_at(curve, m, 10) for m in MARKS]
+        passed = curve_marks.passes_from(curve, 0.95, 10)
+        lines.append(f"| `{run_dir.name}` | "
+                     + " / ".join("-" if v is None else f"{v:.2f}" for v in means)
+                     + f" | {'never' if passed is None else f'{passed // 1000} k'} |")
+    return lines
+
+
 def replace_table(text: str, after: str, table: list[str]) -> str:
     """``text`` with the first markdown table after the line ``after`` (or, when ``after``
     is a table header, the table it starts) replaced by ``table``."""
@@ -115,19 +142,22 @@ def replace_table(text: str, after: str, table: list[str]) -> str:
     return "\n".join(lines[:start] + table + lines[end:]) + ("\n" if text.endswith("\n") else "")
 
 
-def tables(root: Path = ROOT) -> tuple[list[str], list[str]]:
-    """Table II (tuned) and the per-run table, from the reports and records under ``root``."""
-    return table2(*(read_csv(root / r) for r in REPORTS)), run_table(root / RECORDS)
+def tables(root: Path = ROOT) -> tuple[list[str], list[str], list[str]]:
+    """Table II (tuned), the per-run table and the learning-speed table, from the reports and
+    records under ``root``."""
+    return (table2(*(read_csv(root / r) for r in REPORTS)), run_table(root / RECORDS),
+            speed_table(root / RECORDS))
 
 
 def updated_docs(root: Path = ROOT, written: tuple | None = None) -> dict[Path, str]:
     """``{doc: its text with the tables written from the records}`` (``written``: the
     :func:`tables` already built)."""
-    table2_lines, run_lines = written or tables(root)
+    table2_lines, run_lines, speed_lines = written or tables(root)
     out = {root / d: replace_table((root / d).read_text(), HEADING, table2_lines)
            for d in TABLE2_DOCS}
     runs_doc = root / RUNS_DOC
-    out[runs_doc] = replace_table(runs_doc.read_text(), "| run | commit |", run_lines)
+    text = replace_table(runs_doc.read_text(), "| run | commit |", run_lines)
+    out[runs_doc] = replace_table(text, "| run | 10-epoch clean mean at", speed_lines)
     return out
 
 
@@ -140,7 +170,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     written = tables(args.root)
     if not (args.write or args.check):
-        print("\n".join(written[0]) + "\n\n" + "\n".join(written[1]))
+        print("\n\n".join("\n".join(table) for table in written))
         return 0
     docs = updated_docs(args.root, written)
     stale = [d for d, text in docs.items() if d.read_text() != text]

@@ -206,3 +206,19 @@ def test_the_table_script_refuses_a_run_not_tested_under_strongest():
     dropped = [r for r in strongest if (r["task"], r["method"]) != ("Push", "rgcrl")]
     with pytest.raises(ValueError, match="Push.*rgcrl.*strongest"):
         tables.table2(mixed, dropped)
+
+
+def test_the_speed_table_reads_each_1m_records_curve(tmp_path):
+    tables = load_module(ROOT / "sota-check/tuned_tables.py")
+    curve = [{"epoch": 2 * (i + 1), "env_steps": 5000 * (i + 1),
+              "eval/success_rate": 1.0 if i >= 60 else 0.5} for i in range(100)]
+    for run in ("rgcrl_Push_s1", "rgcrl_Reach_s0", "td3_her_Push_s0"):
+        (tmp_path / run).mkdir()
+        (tmp_path / run / "summary.json").write_text(json.dumps({"curve": curve}))
+    lines = tables.speed_table(tmp_path)
+    assert lines[0] == tables.SPEED_HEADER
+    # Reach is left out; TD3-HER before RGCRL (the table's method order); the tests from
+    # 305 k are 1.0, so the first 10 epochs at mean 1.0 end at 325 k
+    assert lines[2:] == [
+        "| `td3_her_Push_s0` | 0.50 / 0.50 / 0.50 / 1.00 / 1.00 / - | 325 k |",
+        "| `rgcrl_Push_s1` | 0.50 / 0.50 / 0.50 / 1.00 / 1.00 / - | 325 k |"]
