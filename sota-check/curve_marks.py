@@ -28,8 +28,8 @@ def _window(curve: list[dict], end: int, epochs: int) -> list[float]:
 
 def mean_at(curve: list[dict], env_steps: int, epochs: int) -> float | None:
     """The ``epochs``-epoch mean clean success at the last test at or below ``env_steps``
-    (None if the curve ends before the mark)."""
-    if curve[-1]["env_steps"] < env_steps:
+    (None if the curve ends before the mark or starts after it)."""
+    if curve[-1]["env_steps"] < env_steps or curve[0]["env_steps"] > env_steps:
         return None
     end = max(i for i, r in enumerate(curve) if r["env_steps"] <= env_steps)
     return statistics.fmean(_window(curve, end, epochs))
@@ -49,6 +49,7 @@ def passes_from(curve: list[dict], threshold: float, epochs: int) -> int | None:
 
 
 def check_curve(curve: list[dict], source: str) -> None:
+    """Exit with a message naming ``source`` if ``curve`` cannot be read as a learning curve."""
     if not curve:
         raise SystemExit(f"{source}: the curve is empty")
     epochs = [r["epoch"] for r in curve]

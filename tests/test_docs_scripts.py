@@ -102,6 +102,7 @@ def test_curve_marks_means_end_at_the_last_test_within_the_mark():
     assert marks.mean_at(curve, 27_000, 10) == pytest.approx(0.2)
     assert marks.mean_at(curve, 40_000, 4) == pytest.approx(0.65)   # the last two tests
     assert marks.mean_at(curve, 45_000, 10) is None                  # past the curve's end
+    assert marks.mean_at(curve, 4_000, 10) is None                   # before its first test
 
 
 def test_curve_marks_pass_needs_a_full_window():
