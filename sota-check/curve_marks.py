@@ -18,6 +18,8 @@ import statistics
 from pathlib import Path
 
 SUCCESS = "eval/success_rate"
+WINDOW_EPOCHS = 10   # epochs per mean
+THRESHOLD = 0.95     # the success a run has learned the task at
 
 
 def _window(curve: list[dict], end: int, epochs: int) -> list[float]:
@@ -73,7 +75,7 @@ def _steps(text: str) -> int:
     return int(value)
 
 
-def _k(env_steps: int) -> str:
+def kilo_steps(env_steps: int) -> str:
     return f"{env_steps / 1000:g} k"
 
 
@@ -82,9 +84,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("progress", help="a run's progress.json or summary.json (its 'curve')")
     p.add_argument("--at", default="100k,200k,300k,400k,500k,700k",
                    help="comma-separated env-step marks (default 100k,200k,300k,400k,500k,700k)")
-    p.add_argument("--window", type=int, default=10, help="epochs per mean (default 10)")
-    p.add_argument("--threshold", type=float, default=0.95,
-                   help="success the window mean must reach (default 0.95)")
+    p.add_argument("--window", type=int, default=WINDOW_EPOCHS,
+                   help=f"epochs per mean (default {WINDOW_EPOCHS})")
+    p.add_argument("--threshold", type=float, default=THRESHOLD,
+                   help=f"success the window mean must reach (default {THRESHOLD})")
     args = p.parse_args(argv)
     if args.window < 1:
         p.error(f"--window must be >= 1, got {args.window}")
@@ -97,12 +100,12 @@ def main(argv: list[str] | None = None) -> None:
     curve = json.loads(Path(args.progress).read_text())["curve"]
     check_curve(curve, args.progress)
     means = [mean_at(curve, m, args.window) for m in marks]
-    print(f"{args.window}-epoch clean mean at " + " / ".join(_k(m) for m in marks) + ": "
+    print(f"{args.window}-epoch clean mean at " + " / ".join(kilo_steps(m) for m in marks) + ": "
           + " / ".join("-" if v is None else f"{v:.2f}" for v in means))
     first = passes_from(curve, args.threshold, args.window)
     print(f"{args.window}-epoch clean mean >= {args.threshold:g} from: "
-          + ("never" if first is None else _k(first))
-          + f" (curve to {_k(curve[-1]['env_steps'])})")
+          + ("never" if first is None else kilo_steps(first))
+          + f" (curve to {kilo_steps(curve[-1]['env_steps'])})")
 
 
 if __name__ == "__main__":

@@ -39,8 +39,9 @@ REPORTS = ("docs/table2/tuned/table2.csv", "docs/table2/tuned/strongest/table2.c
 RUNS_DOC = "docs/table2/tuned/README.md"
 RECORDS = "docs/table2/tuned/runs"
 MARKS = (100_000, 200_000, 300_000, 400_000, 500_000, 700_000)
-SPEED_HEADER = ("| run | 10-epoch clean mean at " + " / ".join(f"{m // 1000} k" for m in MARKS)
-                + " | 10-epoch clean mean >= 0.95 from |")
+_WINDOW = f"{curve_marks.WINDOW_EPOCHS}-epoch clean mean"
+SPEED_HEADER = (f"| run | {_WINDOW} at " + " / ".join(curve_marks.kilo_steps(m) for m in MARKS)
+                + f" | {_WINDOW} >= {curve_marks.THRESHOLD:g} from |")
 RUN_HEADER = ("| run | commit | clean success | mixed 1x: success / f | `strongest` 1x: success / f "
               "| mixed 16x: success / f (20 episodes) |")
 
@@ -90,10 +91,15 @@ def _order(run_dir: Path) -> tuple:
     return TASKS.index(task), list(LABELS).index(method), int(seed)
 
 
+def _run_dirs(records: Path) -> list[Path]:
+    """The records' run directories, task by task, method by method, seed by seed."""
+    return sorted((d for d in records.iterdir() if d.is_dir()), key=_order)
+
+
 def run_table(records: Path) -> list[str]:
     """The markdown lines of the per-run table, task by task, method by method, seed by seed."""
     lines = [RUN_HEADER, "| --- | --- | --- | --- | --- | --- |"]
-    for run_dir in sorted((d for d in records.iterdir() if d.is_dir()), key=_order):
+    for run_dir in _run_dirs(records):
         summary = json.loads((run_dir / "summary.json").read_text())
         mixed = json.loads((run_dir / "eval_mixed.json").read_text())
         one, sixteen = _at(mixed, 1.0), _at(mixed, 16.0)
@@ -113,17 +119,17 @@ def speed_table(records: Path) -> list[str]:
     """The markdown lines of the learning-speed table: the Push and PickAndPlace records'
     curves (``summary.json``), at :data:`MARKS` and where they pass 0.95."""
     lines = [SPEED_HEADER, "| --- | --- | --- |"]
-    runs = sorted((d for d in records.iterdir() if d.is_dir()), key=_order)
-    for run_dir in runs:
+    window = curve_marks.WINDOW_EPOCHS
+    for run_dir in _run_dirs(records):
         if _order(run_dir)[0] == TASKS.index("Reach"):
             continue
         curve = json.loads((run_dir / "summary.json").read_text())["curve"]
         curve_marks.check_curve(curve, str(run_dir / "summary.json"))
-        means = [curve_marks.mean_at(curve, m, 10) for m in MARKS]
-        passed = curve_marks.passes_from(curve, 0.95, 10)
+        means = [curve_marks.mean_at(curve, m, window) for m in MARKS]
+        passed = curve_marks.passes_from(curve, curve_marks.THRESHOLD, window)
         lines.append(f"| `{run_dir.name}` | "
                      + " / ".join("-" if v is None else f"{v:.2f}" for v in means)
-                     + f" | {'never' if passed is None else f'{passed // 1000} k'} |")
+                     + f" | {'never' if passed is None else curve_marks.kilo_steps(passed)} |")
     return lines
 
 
@@ -157,7 +163,7 @@ def updated_docs(root: Path = ROOT, written: tuple | None = None) -> dict[Path, 
            for d in TABLE2_DOCS}
     runs_doc = root / RUNS_DOC
     text = replace_table(runs_doc.read_text(), "| run | commit |", run_lines)
-    out[runs_doc] = replace_table(text, "| run | 10-epoch clean mean at", speed_lines)
+    out[runs_doc] = replace_table(text, f"| run | {_WINDOW} at", speed_lines)
     return out
 
 
