@@ -134,3 +134,53 @@ def test_curve_marks_prints_the_doc_row_and_refuses_bad_input(tmp_path, capsys):
     path.write_text(json.dumps({"curve": _curve([0.5, 0.5])[::-1]}))
     with pytest.raises(SystemExit, match="epochs are not increasing"):
         marks.main([str(path)])
+
+
+def test_f_by_goal_resets_alone_give_the_goals_of_played_episodes():
+    """sota-check/f_by_goal.py recomputes a test's goal heights from resets of a fresh env; the
+    test env plays its episodes between those resets, so stepping must not change the goals."""
+    from rgcrl_trl.envs import make_env
+
+    by_goal = script("sota-check/f_by_goal.py")
+    env = make_env("PickAndPlace", seed=11, max_episode_steps=6)
+    played = []
+    for _ in range(3):
+        td = env.rollout(6)                        # random actions, a whole episode
+        played.append(float(td["desired_goal"][0, 2] - td["achieved_goal"][0, 2]))
+    env.close()
+    assert by_goal.goal_heights("PickAndPlace", 11, 3) == pytest.approx(played, abs=1e-7)
+    assert by_goal.goal_heights("PickAndPlace", 12, 3) != pytest.approx(played, abs=1e-7)
+
+
+def test_f_by_goal_splits_success_and_f_by_goal_height():
+    by_goal = script("sota-check/f_by_goal.py")
+    heights = [0.0, 0.02, 0.1, 0.15, 0.0]          # table, low air, high air, high air, table
+    bins = by_goal.split_by_goal(heights, [1, 1, 0, 1, 1], [0.1, 0.2, 0.01, 0.03, 0.3])
+    assert bins["table"] == {"episodes": 2, "success": 1.0, "f": pytest.approx(0.2)}
+    assert bins["low air"] == {"episodes": 1, "success": 1.0, "f": pytest.approx(0.2)}
+    assert bins["high air"] == {"episodes": 2, "success": 0.5, "f": pytest.approx(0.02)}
+    assert bins["all"] == {"episodes": 5, "success": 0.8, "f": pytest.approx(0.128)}
+    assert by_goal.split_by_goal([0.1], [1], [0.5])["table"] == {
+        "episodes": 0, "success": None, "f": None}
+    with pytest.raises(ValueError, match="lengths 2, 1, 2"):
+        by_goal.split_by_goal([0.0, 0.1], [1], [0.1, 0.2])
+
+
+def test_f_by_goal_prints_a_row_per_record_and_refuses_other_tasks(tmp_path, capsys, monkeypatch):
+    by_goal = script("sota-check/f_by_goal.py")
+    monkeypatch.setattr(by_goal, "goal_heights", lambda task, seed, n: [0.0, 0.1, 0.2][:n])
+    result = {**_eval_json([1, 1, 0], [1, 0, 0], [0.04, 0.01, 0.02]), "task": "PickAndPlace"}
+    (tmp_path / "td3_her_PickAndPlace_s2").mkdir()
+    (tmp_path / "td3_her_PickAndPlace_s2" / "eval_mixed.json").write_text(json.dumps(result))
+    by_goal.main(["--records", str(tmp_path), "--json", str(tmp_path / "rows.json")])
+    row = capsys.readouterr().out.splitlines()[2]
+    assert [c.strip() for c in row.split("|")[1:-1]] == [
+        "td3_her_PickAndPlace_s2", "123456", "1.00 / 0.0400 (1)", "-", "0.00 / 0.0150 (2)",
+        "0.33 / 0.0233"]
+    assert json.loads((tmp_path / "rows.json").read_text())[0]["bins"]["high air"]["episodes"] == 2
+    result["task"] = "Push"
+    (tmp_path / "td3_her_PickAndPlace_s2" / "eval_mixed.json").write_text(json.dumps(result))
+    with pytest.raises(SystemExit, match="a record of task 'Push'"):
+        by_goal.main(["--records", str(tmp_path)])
+    with pytest.raises(SystemExit, match="no .*eval_strongest.json"):
+        by_goal.main(["--records", str(tmp_path), "--attack", "strongest"])
