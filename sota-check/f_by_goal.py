@@ -32,7 +32,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "sota-check"))
-from grasp import BINS  # noqa: E402  (table / low air / high air goal heights)
+from grasp import BINS, goal_bins  # noqa: E402  (table / low air / high air goal heights)
 
 from rgcrl_trl.envs import make_env  # noqa: E402
 from rgcrl_trl.evaluate import attacked_at  # noqa: E402
@@ -61,7 +61,7 @@ def split_by_goal(heights, successes, f) -> dict:
     if not (h.shape == ok.shape == r.shape and h.ndim == 1 and h.numel() > 0):
         raise ValueError(f"split_by_goal needs three equal non-empty per-episode lists, got "
                          f"lengths {len(heights)}, {len(successes)}, {len(f)}")
-    masks = [(name, (h >= lo) & (h < hi)) for name, lo, hi in BINS]
+    masks = goal_bins(h)
     masks.append(("all", torch.ones_like(h, dtype=torch.bool)))
     out = {}
     for name, mask in masks:

@@ -45,6 +45,11 @@ BINS = (("table", 0.0, 0.005), ("low air", 0.005, SUCCESS_DISTANCE),
 LIFTED = 0.01
 
 
+def goal_bins(goal_heights: torch.Tensor) -> list[tuple[str, torch.Tensor]]:
+    """``(name, mask)`` per bin of :data:`BINS`: which episodes' goals lie at that height."""
+    return [(name, (goal_heights >= lo) & (goal_heights < hi)) for name, lo, hi in BINS]
+
+
 def split(goal_heights, max_lifts, successes) -> dict:
     """Per-episode lists -> success per goal-height bin, the share of episodes with the object
     lifted, and the success of the high-air goals among lifted and unlifted episodes."""
@@ -54,8 +59,7 @@ def split(goal_heights, max_lifts, successes) -> dict:
         raise ValueError(f"split needs three equal non-empty per-episode lists, got lengths "
                          f"{len(goal_heights)}, {len(max_lifts)}, {len(successes)}")
     bins = {}
-    for name, lo, hi in BINS:
-        mask = (h >= lo) & (h < hi)
+    for name, mask in goal_bins(h):
         n = int(mask.sum())
         bins[name] = {"episodes": n, "success": float(ok[mask].mean()) if n else None}
     lifted = lift > LIFTED
